@@ -1,0 +1,1 @@
+"""Parts every service shares: the driving vocabulary, segments, models, losses, metrics, codec."""

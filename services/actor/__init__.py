@@ -1,0 +1,1 @@
+"""The actor: one vehicle, its backend, its policy and its backtracking adder."""

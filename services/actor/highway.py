@@ -1,0 +1,371 @@
+"""The driving world: a gymnasium environment over highway-env that shows the agent
+what the paper's car sees and accepts what it does.
+
+`DrivingEnv` owns the simulator, the frame stack, the speed controller and the
+route/command planner. The agent's observation is camera-like only (a stack of
+grayscale frames of the ego-centred view, the ego speed and the command c_t);
+everything privileged (lane geometry, gaps, time-to-collision) is returned in
+``info["features"]`` for the overseer and the metrics, never in the observation.
+
+Usage::
+
+    env = DrivingEnv(WorldSettings(scenario="racetrack", seed=3))
+    obs, info = env.reset()
+    while True:
+        obs, _, terminated, truncated, info = env.step(np.array([steer, brake]))
+        if terminated or truncated:
+            print(info["end_reason"]); break
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections import deque
+from dataclasses import dataclass
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers the highway-env scenarios with gymnasium)
+import numpy as np
+
+from common.driving import (
+    COMMAND_FOLLOW,
+    COMMAND_LEFT,
+    COMMAND_RIGHT,
+    Features,
+    validate_action,
+    wrap_angle,
+)
+
+SCENARIOS = ("highway", "racetrack")
+
+# Features are always finite so they travel as plain floats: beyond these caps the
+# vehicle ahead is "far away" and "never reached".
+GAP_MAX_M = 200.0
+TTC_MAX_S = 100.0
+# How far ahead the lane's curvature is averaged, in seconds of travel.
+CURVATURE_PREVIEW_S = 0.2
+
+_PER_SCENARIO = {
+    # env id, px per metre, target speed m/s, max steering rad, traffic vehicles
+    "highway": ("highway-v0", 1.75, 25.0, 0.25, 20),
+    "racetrack": ("racetrack-v0", 3.5, 10.0, math.pi / 4, 0),
+}
+
+
+@dataclass
+class WorldSettings:
+    """Settings of the driving world (highway-env backend)."""
+
+    scenario: str = "highway"
+    """`highway` (multi-lane road with traffic, lane-change commands) or `racetrack` (curvy track, follow only)."""
+    seed: int = 0
+    """Seed of the first episode; episode i uses seed + i unless reset() is given one."""
+    policy_hz: float = 5.0
+    """Agent steps per simulated second (the paper drove at 4 frames/s)."""
+    simulation_hz: float = 15.0
+    """Physics steps per simulated second; a multiple of policy_hz."""
+    frame_size: int = 84
+    """Side of the square grayscale frame, pixels."""
+    frame_stack: int = 4
+    """Frames per observation (the newest last)."""
+    scaling: float | None = None
+    """Camera zoom, pixels per metre (default per scenario: highway 1.75, racetrack 3.5)."""
+    traffic: int | None = None
+    """Other vehicles (default per scenario: highway 20, racetrack 0)."""
+    lanes: int = 4
+    """Lanes of the highway scenario."""
+    target_speed: float | None = None
+    """Speed the PID holds unless braking, m/s (default: highway 25, racetrack 10)."""
+    max_steering: float | None = None
+    """Steering angle at steer = ±1, radians (default: highway 0.25, racetrack π/4)."""
+    speed_gain: float = 1.0
+    """Proportional gain of the speed controller, (m/s²) per (m/s)."""
+    brake_decel: float = 5.0
+    """Deceleration while braking, m/s² (the car stops; it never reverses)."""
+    episode_seconds: float = 120.0
+    """Episodes are truncated after this much simulated time."""
+    lane_change_every_s: tuple[float, float] = (6.0, 16.0)
+    """Highway: the planner issues a lane change after a uniform random wait in this range, seconds."""
+    lane_change_timeout_s: float = 8.0
+    """Highway: a lane change not completed in this time is abandoned (command back to follow)."""
+    min_lane_change_gap_m: float = 15.0
+    """Highway: the planner only commands a lane change when the target lane is this clear ahead and behind."""
+
+    def resolved(self) -> WorldSettings:
+        """A copy with the per-scenario defaults filled in."""
+        if self.scenario not in _PER_SCENARIO:
+            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {SCENARIOS}")
+        ratio = self.simulation_hz / self.policy_hz
+        if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
+            raise ValueError("simulation_hz must be a whole multiple of policy_hz")
+        _, scaling, speed, steer, traffic = _PER_SCENARIO[self.scenario]
+        return dataclasses.replace(
+            self,
+            scaling=scaling if self.scaling is None else self.scaling,
+            target_speed=speed if self.target_speed is None else self.target_speed,
+            max_steering=steer if self.max_steering is None else self.max_steering,
+            traffic=traffic if self.traffic is None else self.traffic,
+        )
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.policy_hz
+
+
+@dataclass
+class _Route:
+    """The planner's state: which lane the command refers to and since when."""
+
+    target_lane: int
+    command: int = COMMAND_FOLLOW
+    source_lane: int = 0
+    command_since: float = 0.0
+    next_change_at: float = 0.0
+
+
+class DrivingEnv(gym.Env):
+    """Camera-to-control driving over highway-env; see the module docstring."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, settings: WorldSettings | None = None):
+        # An all-zeros camera is a silent failure; refuse it loudly.
+        if os.environ.get("SDL_VIDEODRIVER") == "dummy":
+            raise RuntimeError("SDL_VIDEODRIVER=dummy makes highway-env frames all zeros; unset it or use 'offscreen'")
+        self.settings = (settings or WorldSettings()).resolved()
+        s = self.settings
+        self.observation_space = gym.spaces.Dict(
+            {
+                "frames": gym.spaces.Box(0, 255, (s.frame_stack, s.frame_size, s.frame_size), np.uint8),
+                "speed": gym.spaces.Box(-np.inf, np.inf, (), np.float32),
+                "command": gym.spaces.Discrete(3),
+            }
+        )
+        self.action_space = gym.spaces.Box(np.array([-1.0, 0.0], np.float32), np.array([1.0, 1.0], np.float32))
+        self._env = gym.make(_PER_SCENARIO[s.scenario][0], config=self._highway_config())
+        self._frames: deque[np.ndarray] = deque(maxlen=s.frame_stack)
+        self._episode = -1
+        self._rng = np.random.default_rng(s.seed)
+        self._route = _Route(target_lane=0)
+        self._time = 0.0
+        self._distance = 0.0
+        self._steps = 0
+
+    # -- gymnasium API -------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._episode += 1
+        seed = self.settings.seed + self._episode if seed is None else seed
+        super().reset(seed=seed)
+        self._rng = np.random.default_rng(seed)
+        frame, _ = self._env.reset(seed=seed)
+        self._frames.clear()
+        for _ in range(self.settings.frame_stack):
+            self._frames.append(frame[0])
+        self._time = 0.0
+        self._distance = 0.0
+        self._steps = 0
+        lane = self._ego.lane_index[2]
+        self._route = _Route(target_lane=lane, source_lane=lane, next_change_at=self._next_change_wait())
+        features = self._features()
+        return self._observation(features), {"features": features, "end_reason": None}
+
+    def step(self, action):
+        action = validate_action(action)
+        ego = self._ego
+        before = np.array(ego.position, dtype=float)
+        accel = self._speed_control(float(ego.speed), brake=action[1] >= 0.5)
+        normalized = np.array([accel / 5.0, action[0] * self.settings.max_steering / (math.pi / 4)])
+        frame, _, _, _, _ = self._env.step(normalized)
+        self._frames.append(frame[0])
+        self._time += self.settings.dt
+        self._steps += 1
+        self._distance += float(np.linalg.norm(np.asarray(ego.position) - before))
+        self._plan()
+        features = self._features()
+        end_reason = None
+        if features.crashed:
+            end_reason = "crash"
+        elif not features.on_road:
+            end_reason = "departure"
+        truncated = end_reason is None and self._time >= self.settings.episode_seconds - 1e-9
+        if truncated:
+            end_reason = "time_limit"
+        terminated = end_reason in ("crash", "departure")
+        return self._observation(features), 0.0, terminated, truncated, {"features": features, "end_reason": end_reason}
+
+    def close(self):
+        self._env.close()
+
+    # -- what the world exposes --------------------------------------------------------
+    @property
+    def episode(self) -> int:
+        return self._episode
+
+    @property
+    def ego_position(self) -> tuple[float, float]:
+        """World position of the ego vehicle, metres (for the monitor's map)."""
+        x, y = self._ego.position
+        return float(x), float(y)
+
+    def lane_lines(self, samples_per_lane: int = 50) -> list[np.ndarray]:
+        """The road's lane centre lines as polylines of world points (for the monitor's map)."""
+        lines = []
+        for _from, tos in self._env.unwrapped.road.network.graph.items():
+            for _to, lanes in tos.items():
+                for lane in lanes:
+                    s = np.linspace(0.0, lane.length, samples_per_lane)
+                    lines.append(np.array([lane.position(si, 0.0) for si in s]))
+        return lines
+
+    # -- internals -------------------------------------------------------------------
+    @property
+    def _ego(self):
+        return self._env.unwrapped.vehicle
+
+    def _highway_config(self) -> dict:
+        s = self.settings
+        config = {
+            "observation": {
+                "type": "GrayscaleObservation",
+                "observation_shape": (s.frame_size, s.frame_size),
+                "stack_size": 1,
+                "weights": [0.2989, 0.5870, 0.1140],
+                "scaling": s.scaling,
+                "centering_position": [0.3, 0.5] if s.scenario == "highway" else [0.5, 0.5],
+            },
+            "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True},
+            "policy_frequency": s.policy_hz,
+            "simulation_frequency": s.simulation_hz,
+            "duration": s.episode_seconds * 10,  # we truncate ourselves
+            "offscreen_rendering": True,
+        }
+        if s.scenario == "highway":
+            config.update(lanes_count=s.lanes, vehicles_count=s.traffic, vehicles_density=1.0)
+        else:
+            config.update(other_vehicles=s.traffic)
+        return config
+
+    def _speed_control(self, speed: float, brake: bool) -> float:
+        """Acceleration: a P controller on the target speed, or a full stop when braking."""
+        s = self.settings
+        if brake:
+            return -min(s.brake_decel, max(speed, 0.0) / s.dt)
+        return float(np.clip(s.speed_gain * (s.target_speed - speed), -5.0, 5.0))
+
+    def _next_change_wait(self) -> float:
+        lo, hi = self.settings.lane_change_every_s
+        return self._time + float(self._rng.uniform(lo, hi))
+
+    def _commanded_lane(self):
+        """The lane the command refers to, on the road segment the ego is on."""
+        _from, _to, _ = self._ego.lane_index
+        return self._env.unwrapped.road.network.get_lane((_from, _to, self._route.target_lane))
+
+    def _plan(self) -> None:
+        """The route planner: random lane changes on the highway, follow elsewhere."""
+        if self.settings.scenario != "highway":
+            return
+        route, ego = self._route, self._ego
+        if route.command != COMMAND_FOLLOW:
+            lane = self._commanded_lane()
+            lateral = lane.local_coordinates(ego.position)[1]
+            done = abs(lateral) < 0.5
+            if done or self._time - route.command_since > self.settings.lane_change_timeout_s:
+                if not done:  # abandoned: follow whatever lane the car is in now
+                    route.target_lane = ego.lane_index[2]
+                route.command = COMMAND_FOLLOW
+                route.next_change_at = self._next_change_wait()
+            return
+        if self._time < route.next_change_at:
+            return
+        current = ego.lane_index[2]
+        choices = [(COMMAND_LEFT, current - 1), (COMMAND_RIGHT, current + 1)]
+        choices = [(c, l) for c, l in choices if 0 <= l < self.settings.lanes and self._lane_clear(l)]
+        if not choices:
+            route.next_change_at = self._time + 1.0
+            return
+        command, lane = choices[int(self._rng.integers(len(choices)))]
+        route.command, route.source_lane, route.target_lane = command, current, lane
+        route.command_since = self._time
+
+    def _lane_clear(self, lane_id: int) -> bool:
+        ego = self._ego
+        _from, _to, _ = ego.lane_index
+        front, rear = self._env.unwrapped.road.neighbour_vehicles(ego, (_from, _to, lane_id))
+        lane = self._env.unwrapped.road.network.get_lane((_from, _to, lane_id))
+        s = lane.local_coordinates(ego.position)[0]
+        gap = self.settings.min_lane_change_gap_m
+        for other in (front, rear):
+            if other is not None and abs(lane.local_coordinates(other.position)[0] - s) < gap:
+                return False
+        return True
+
+    def _gap_ahead(self, lane_index) -> tuple[float, float]:
+        """Bumper-to-bumper gap (m) and time-to-collision (s) to the vehicle ahead in a lane."""
+        ego = self._ego
+        front, _ = self._env.unwrapped.road.neighbour_vehicles(ego, lane_index)
+        if front is None:
+            return GAP_MAX_M, TTC_MAX_S
+        lane = self._env.unwrapped.road.network.get_lane(lane_index)
+        gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(ego.position)[0]
+        gap -= (front.LENGTH + ego.LENGTH) / 2
+        # Along-lane speeds: what closes the gap.
+        heading = lane.heading_at(lane.local_coordinates(ego.position)[0])
+        closing = ego.speed * math.cos(ego.heading - heading) - front.speed * math.cos(front.heading - heading)
+        gap = float(np.clip(gap, 0.0, GAP_MAX_M)) if gap > 0 else 0.0
+        ttc = gap / closing if closing > 1e-6 else TTC_MAX_S
+        return gap, float(min(ttc, TTC_MAX_S))
+
+    def _features(self) -> Features:
+        ego, route, s = self._ego, self._route, self.settings
+        lane = self._commanded_lane()
+        longitudinal, lateral = lane.local_coordinates(ego.position)
+        lane_heading = lane.heading_at(longitudinal)
+        preview = max(1.0, float(ego.speed) * CURVATURE_PREVIEW_S)
+        turn = wrap_angle(lane.heading_at(longitudinal + preview) - lane_heading)
+        # The corridor the car may use: the commanded lane, plus the lane it is
+        # leaving while a lane change is under way (lateral coordinates grow rightwards).
+        half = lane.width_at(longitudinal) / 2
+        lo, hi = -half, half
+        if route.command == COMMAND_LEFT:
+            hi += 2 * half
+        elif route.command == COMMAND_RIGHT:
+            lo -= 2 * half
+        gap, ttc = self._gap_ahead(ego.lane_index)
+        if route.command != COMMAND_FOLLOW:
+            _from, _to, _ = ego.lane_index
+            gap2, ttc2 = self._gap_ahead((_from, _to, route.target_lane))
+            gap, ttc = min(gap, gap2), min(ttc, ttc2)
+        return Features(
+            step=self._steps,
+            sim_time=self._time,
+            distance=self._distance,
+            speed=float(ego.speed),
+            command=route.command,
+            lateral_offset=float(lateral),
+            heading_error=float(wrap_angle(ego.heading - lane_heading)),
+            lane_width=float(2 * half),
+            corridor_lo=float(lo),
+            corridor_hi=float(hi),
+            curvature=float(turn / preview),
+            gap=gap,
+            ttc=ttc,
+            on_road=bool(ego.on_road),
+            crashed=bool(ego.crashed),
+            x=float(ego.position[0]),
+            y=float(ego.position[1]),
+            heading=float(ego.heading),
+            target_speed=float(s.target_speed),
+            max_steering=float(s.max_steering),
+            wheelbase_half=float(ego.LENGTH / 2),
+        )
+
+    def _observation(self, features: Features) -> dict:
+        return {
+            "frames": np.stack(self._frames),
+            "speed": np.float32(features.speed),
+            "command": int(features.command),
+        }
+

@@ -1,0 +1,1 @@
+"""The overseer: the expert policy π* and the delayed takeover decision."""

@@ -1,0 +1,68 @@
+"""The expert policy π*: a lane-following controller that brakes for the car ahead.
+
+It reads only the privileged `Features` of a step, so the same expert drives every
+backend that reports them. Steering is highway-env's ControlledVehicle law (a
+proportional lateral-speed command, then a proportional heading-rate command, turned
+into a wheel angle through the bicycle model), with the lane's curvature ahead as
+feed-forward. Braking is bang-bang on time-to-collision and time headway.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.driving import Features, wrap_angle
+
+
+@dataclass
+class ExpertSettings:
+    """Gains and thresholds of the lane-following expert."""
+
+    kp_lateral: float = 1 / 0.6
+    """Lateral-speed command per metre of offset, 1/s."""
+    kp_heading: float = 1 / 0.2
+    """Heading-rate command per radian of heading error, 1/s."""
+    tau_pursuit: float = 0.1
+    """Look-ahead of the curvature feed-forward, s."""
+    max_heading_command: float = math.pi / 4
+    """Largest heading the expert aims relative to the lane, rad."""
+    brake_ttc_s: float = 3.0
+    """Brake when time-to-collision with the car ahead drops below this, s."""
+    brake_headway_s: float = 0.8
+    """Brake when the gap ahead is shorter than this many seconds of travel (plus 2 m)."""
+
+
+class Expert:
+    """π*(s_t, c_t): `act(features) -> [steer, brake]`."""
+
+    def __init__(self, settings: ExpertSettings | None = None):
+        self.settings = settings or ExpertSettings()
+
+    def act(self, f: Features) -> np.ndarray:
+        return np.array([self.steer(f), self.brake(f)], dtype=np.float32)
+
+    def steer(self, f: Features) -> float:
+        s = self.settings
+        speed = max(f.speed, 1.0)
+        lateral_speed_command = -s.kp_lateral * f.lateral_offset
+        heading_command = math.asin(float(np.clip(lateral_speed_command / speed, -1.0, 1.0)))
+        heading_command = float(np.clip(heading_command, -s.max_heading_command, s.max_heading_command))
+        # In a steady turn the body points outside the direction of motion by the slip
+        # angle; aim the body there, or the car settles off-centre in every curve.
+        steady_slip = math.asin(float(np.clip(f.wheelbase_half * f.curvature, -1.0, 1.0)))
+        heading_reference = f.curvature * speed * s.tau_pursuit + heading_command - steady_slip
+        heading_rate_command = s.kp_heading * wrap_angle(heading_reference - f.heading_error)
+        # Feed-forward for following the curve itself: yaw rate = curvature × speed.
+        heading_rate_command += f.curvature * speed
+        slip = math.asin(float(np.clip(f.wheelbase_half / speed * heading_rate_command, -1.0, 1.0)))
+        wheel_angle = math.atan(2 * math.tan(slip))
+        return float(np.clip(wheel_angle / f.max_steering, -1.0, 1.0))
+
+    def brake(self, f: Features) -> float:
+        s = self.settings
+        too_close = f.gap < 2.0 + s.brake_headway_s * f.speed
+        return 1.0 if (f.ttc < s.brake_ttc_s or too_close) else 0.0
+

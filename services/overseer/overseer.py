@@ -1,0 +1,148 @@
+"""The delayed overseer: when to take over, and for how long.
+
+`Overseer.judge(vehicle_id, episode, features)` is called once per step of each
+vehicle it watches and returns that step's `Verdict`. It implements the paper's
+effective policy π_eff: the expert drives at step t when the danger judgement p_c
+fired at step t − k*, where k* is the reaction delay; the takeover lasts until the
+vehicle has been judged safe for a hold time. The decision is a deterministic
+function of the features seen and the seed: each vehicle has its own state and its
+own random stream (seeded from the overseer seed and the vehicle id), so one
+overseer watching many vehicles decides for each exactly as it would alone.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.driving import Features, Verdict
+from services.overseer.expert import Expert, ExpertSettings
+
+
+@dataclass
+class DangerSettings:
+    """The danger judgement p_c: predicted lane departure or a short time-to-collision."""
+
+    horizon_s: float = 1.0
+    """Look this far ahead for a lane departure, s."""
+    departure_margin_m: float = 0.0
+    """How far the car's centre may pass the corridor's edge before it counts as a departure, m."""
+    ttc_s: float = 2.0
+    """Danger when time-to-collision with the car ahead is below this, s."""
+    min_gap_m: float = 2.0
+    """Danger when the gap to the car ahead is below this, m."""
+
+
+@dataclass
+class DelaySettings:
+    """The reaction delay k* between the danger judgement and the takeover."""
+
+    seconds: float = 0.5
+    """Median reaction delay, s (rounded to whole steps)."""
+    jitter: float = 0.0
+    """Spread of a lognormal delay (sigma of log-delay); 0 gives a constant delay."""
+    steps: int | None = None
+    """A delay in whole steps, overriding `seconds` (then jitter still applies)."""
+
+    def sample_steps(self, rng: np.random.Generator, dt: float) -> int:
+        median = self.steps * dt if self.steps is not None else self.seconds
+        if median < 0:
+            raise ValueError("reaction delay must be >= 0")
+        delay = median * math.exp(self.jitter * rng.standard_normal()) if self.jitter > 0 else median
+        return int(round(delay / dt))
+
+
+@dataclass
+class OverseerSettings:
+    """Settings of the simulated overseer."""
+
+    danger: DangerSettings = field(default_factory=DangerSettings)
+    delay: DelaySettings = field(default_factory=DelaySettings)
+    expert: ExpertSettings = field(default_factory=ExpertSettings)
+    hold_s: float = 1.0
+    """The expert keeps control until the vehicle has been safe this long, s."""
+    policy_hz: float = 5.0
+    """Step rate of the vehicles watched (converts seconds to steps)."""
+    seed: int = 0
+
+
+def judge_danger(f: Features, s: DangerSettings, dt: float) -> str | None:
+    """p_c: why step `f` is dangerous ("departure", "collision"), or None if it is safe.
+
+    The lane departure is predicted by holding the car's heading while the lane bends:
+    lateral(τ) = offset + v·τ·sin(heading error) − ½·curvature·v²·τ².
+    """
+    if f.crashed or not f.on_road:
+        return "departure" if not f.crashed else "collision"
+    if f.ttc < s.ttc_s or f.gap < s.min_gap_m:
+        return "collision"
+    lo, hi = f.corridor_lo - s.departure_margin_m, f.corridor_hi + s.departure_margin_m
+    steps = max(1, int(round(s.horizon_s / dt)))
+    for i in range(steps + 1):
+        tau = i * dt
+        lateral = f.lateral_offset + f.speed * tau * math.sin(f.heading_error) - 0.5 * f.curvature * f.speed**2 * tau**2
+        if not lo <= lateral <= hi:
+            return "departure"
+    return None
+
+
+@dataclass
+class _Watch:
+    """What the overseer remembers about one vehicle."""
+
+    rng: np.random.Generator
+    episode: int = -1
+    last_step: int = -1
+    takeover: bool = False
+    start_at: int | None = None
+    safe_steps: int = 0
+
+
+class Overseer:
+    """The simulated overseer; see the module docstring."""
+
+    def __init__(self, settings: OverseerSettings | None = None):
+        self.settings = settings or OverseerSettings()
+        self.expert = Expert(self.settings.expert)
+        self._watches: dict[str, _Watch] = {}
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.settings.policy_hz
+
+    def judge(self, vehicle_id: str, episode: int, f: Features) -> Verdict:
+        w = self._watch(vehicle_id)
+        if episode != w.episode:
+            w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps = episode, -1, False, None, 0
+        if f.step <= w.last_step:
+            raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
+        w.last_step = f.step
+        danger = judge_danger(f, self.settings.danger, self.dt) is not None
+        if w.takeover:
+            w.safe_steps = 0 if danger else w.safe_steps + 1
+            if w.safe_steps >= self._hold_steps:
+                w.takeover = False
+        else:
+            if danger and w.start_at is None:
+                w.start_at = f.step + self.settings.delay.sample_steps(w.rng, self.dt)
+            if w.start_at is not None and f.step >= w.start_at:
+                w.takeover, w.start_at, w.safe_steps = True, None, 0
+        action = self.expert.act(f) if w.takeover else None
+        return Verdict(episode=episode, step=f.step, takeover=w.takeover, danger=danger, action=action)
+
+    def forget(self, vehicle_id: str) -> None:
+        """Drop a vehicle that has gone (its state would otherwise linger)."""
+        self._watches.pop(vehicle_id, None)
+
+    @property
+    def _hold_steps(self) -> int:
+        return max(1, int(round(self.settings.hold_s / self.dt)))
+
+    def _watch(self, vehicle_id: str) -> _Watch:
+        if vehicle_id not in self._watches:
+            seed = [self.settings.seed, zlib.crc32(vehicle_id.encode())]
+            self._watches[vehicle_id] = _Watch(rng=np.random.default_rng(seed))
+        return self._watches[vehicle_id]
