@@ -77,6 +77,10 @@ class Features:
     """Bumper-to-bumper gap to the vehicle ahead, m (capped)."""
     ttc: float
     """Time to collision with the vehicle ahead at current speeds, s (capped)."""
+    clear_left: float
+    """Side gap to the nearest vehicle alongside on the left, m (capped)."""
+    clear_right: float
+    """Side gap to the nearest vehicle alongside on the right, m (capped)."""
     on_road: bool
     crashed: bool
     x: float
@@ -84,6 +88,8 @@ class Features:
     y: float
     heading: float
     """World heading, rad."""
+    yaw_rate: float
+    """Heading change over the last step, rad/s."""
     target_speed: float
     """Speed the car's PID holds, m/s."""
     max_steering: float

@@ -44,6 +44,9 @@ SCENARIOS = ("highway", "racetrack")
 # vehicle ahead is "far away" and "never reached".
 GAP_MAX_M = 200.0
 TTC_MAX_S = 100.0
+SIDE_MAX_M = 10.0
+# A vehicle counts as "alongside" when its centre is this close along the lane, m.
+ALONGSIDE_M = 10.0
 # How far ahead the lane's curvature is averaged, in seconds of travel.
 CURVATURE_PREVIEW_S = 0.2
 
@@ -152,6 +155,7 @@ class DrivingEnv(gym.Env):
         self._time = 0.0
         self._distance = 0.0
         self._steps = 0
+        self._yaw_rate = 0.0
 
     # -- gymnasium API -------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -166,6 +170,7 @@ class DrivingEnv(gym.Env):
         self._time = 0.0
         self._distance = 0.0
         self._steps = 0
+        self._yaw_rate = 0.0
         lane = self._ego.lane_index[2]
         self._route = _Route(target_lane=lane, source_lane=lane, next_change_at=self._next_change_wait())
         features = self._features()
@@ -175,6 +180,7 @@ class DrivingEnv(gym.Env):
         action = validate_action(action)
         ego = self._ego
         before = np.array(ego.position, dtype=float)
+        heading_before = float(ego.heading)
         accel = self._speed_control(float(ego.speed), brake=action[1] >= 0.5)
         normalized = np.array([accel / 5.0, action[0] * self.settings.max_steering / (math.pi / 4)])
         frame, _, _, _, _ = self._env.step(normalized)
@@ -182,6 +188,7 @@ class DrivingEnv(gym.Env):
         self._time += self.settings.dt
         self._steps += 1
         self._distance += float(np.linalg.norm(np.asarray(ego.position) - before))
+        self._yaw_rate = wrap_angle(float(ego.heading) - heading_before) / self.settings.dt
         self._plan()
         features = self._features()
         end_reason = None
@@ -318,6 +325,25 @@ class DrivingEnv(gym.Env):
         ttc = gap / closing if closing > 1e-6 else TTC_MAX_S
         return gap, float(min(ttc, TTC_MAX_S))
 
+    def _side_clearance(self) -> tuple[float, float]:
+        """Side gaps (m) to the nearest vehicles alongside, left and right, in the ego lane's frame."""
+        ego = self._ego
+        lane = self._env.unwrapped.road.network.get_lane(ego.lane_index)
+        s_ego, d_ego = lane.local_coordinates(ego.position)
+        left = right = SIDE_MAX_M
+        for other in self._env.unwrapped.road.vehicles:
+            if other is ego:
+                continue
+            s_other, d_other = lane.local_coordinates(other.position)
+            if abs(s_other - s_ego) > ALONGSIDE_M:
+                continue
+            side_gap = abs(d_other - d_ego) - (ego.WIDTH + other.WIDTH) / 2
+            if d_other > d_ego:
+                right = min(right, side_gap)
+            else:
+                left = min(left, side_gap)
+        return float(max(left, 0.0)), float(max(right, 0.0))
+
     def _features(self) -> Features:
         ego, route, s = self._ego, self._route, self.settings
         lane = self._commanded_lane()
@@ -338,6 +364,7 @@ class DrivingEnv(gym.Env):
             _from, _to, _ = ego.lane_index
             gap2, ttc2 = self._gap_ahead((_from, _to, route.target_lane))
             gap, ttc = min(gap, gap2), min(ttc, ttc2)
+        clear_left, clear_right = self._side_clearance()
         return Features(
             step=self._steps,
             sim_time=self._time,
@@ -352,11 +379,14 @@ class DrivingEnv(gym.Env):
             curvature=float(turn / preview),
             gap=gap,
             ttc=ttc,
+            clear_left=clear_left,
+            clear_right=clear_right,
             on_road=bool(ego.on_road),
             crashed=bool(ego.crashed),
             x=float(ego.position[0]),
             y=float(ego.position[1]),
             heading=float(ego.heading),
+            yaw_rate=float(self._yaw_rate),
             target_speed=float(s.target_speed),
             max_steering=float(s.max_steering),
             wheelbase_half=float(ego.LENGTH / 2),

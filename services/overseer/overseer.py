@@ -34,6 +34,8 @@ class DangerSettings:
     """Danger when time-to-collision with the car ahead is below this, s."""
     min_gap_m: float = 2.0
     """Danger when the gap to the car ahead is below this, m."""
+    side_margin_m: float = 0.5
+    """Danger when the car is predicted to come this close to a vehicle alongside, m."""
 
 
 @dataclass
@@ -64,6 +66,8 @@ class OverseerSettings:
     expert: ExpertSettings = field(default_factory=ExpertSettings)
     hold_s: float = 1.0
     """The expert keeps control until the vehicle has been safe this long, s."""
+    handback_clearance_m: float = 2.5
+    """Control is handed back only while no vehicle is alongside closer than this, m."""
     policy_hz: float = 5.0
     """Step rate of the vehicles watched (converts seconds to steps)."""
     seed: int = 0
@@ -72,21 +76,34 @@ class OverseerSettings:
 def judge_danger(f: Features, s: DangerSettings, dt: float) -> str | None:
     """p_c: why step `f` is dangerous ("departure", "collision"), or None if it is safe.
 
-    The lane departure is predicted by holding the car's heading while the lane bends:
-    lateral(τ) = offset + v·τ·sin(heading error) − ½·curvature·v²·τ².
+    The lane departure is predicted by letting the car keep turning at its current yaw
+    rate while the lane bends at its curvature: the heading error grows at
+    (yaw rate - curvature * speed), and the lateral offset at speed * sin(heading error).
     """
-    if f.crashed or not f.on_road:
-        return "departure" if not f.crashed else "collision"
+    if f.crashed:
+        return "collision"
+    if not f.on_road:
+        return "departure"
     if f.ttc < s.ttc_s or f.gap < s.min_gap_m:
         return "collision"
     lo, hi = f.corridor_lo - s.departure_margin_m, f.corridor_hi + s.departure_margin_m
-    steps = max(1, int(round(s.horizon_s / dt)))
-    for i in range(steps + 1):
-        tau = i * dt
-        lateral = f.lateral_offset + f.speed * tau * math.sin(f.heading_error) - 0.5 * f.curvature * f.speed**2 * tau**2
+    # Lateral room to the vehicles alongside, as offsets the car's centre must stay within.
+    side_lo = f.lateral_offset - (f.clear_left - s.side_margin_m)
+    side_hi = f.lateral_offset + (f.clear_right - s.side_margin_m)
+    lateral, heading_error = f.lateral_offset, f.heading_error
+    drift = f.yaw_rate - f.curvature * f.speed
+    tau = _PREDICTION_STEP_S
+    for i in range(max(1, int(round(s.horizon_s / tau))) + 1):
         if not lo <= lateral <= hi:
             return "departure"
+        if i > 0 and not side_lo <= lateral <= side_hi:
+            return "collision"
+        heading_error += drift * tau
+        lateral += f.speed * math.sin(heading_error) * tau
     return None
+
+
+_PREDICTION_STEP_S = 0.05
 
 
 @dataclass
@@ -122,7 +139,8 @@ class Overseer:
         w.last_step = f.step
         danger = judge_danger(f, self.settings.danger, self.dt) is not None
         if w.takeover:
-            w.safe_steps = 0 if danger else w.safe_steps + 1
+            safe = not danger and min(f.clear_left, f.clear_right) >= self.settings.handback_clearance_m
+            w.safe_steps = w.safe_steps + 1 if safe else 0
             if w.safe_steps >= self._hold_steps:
                 w.takeover = False
         else:

@@ -1,0 +1,573 @@
+"""The wire format: every message on the bus, as versioned msgpack, checked on receipt.
+
+This module owns the bytes that travel between services (DESIGN.md §3): the actor's
+per-step state, the overseer's verdicts, segments and their acknowledgements, and
+metrics. Each message is a msgpack map with ``"v"`` (`SCHEMA_VERSION`) and
+``"kind"``; numpy arrays travel as ``{"dtype", "shape", "data"}`` with little-endian
+bytes and a dtype from `ARRAY_DTYPES`. Nothing is pickled. A service encodes with
+``encode_<kind>(...)`` and decodes what it receives with ``decode_<kind>(payload)``,
+which checks the size cap before parsing, then types, shapes, ranges and finiteness,
+and raises `CodecError` (never anything else) for any bytes it will not accept::
+
+    payload = encode_segment(segment)              # actor
+    try:
+        segment = decode_segment(payload)          # learner
+    except CodecError as e:
+        log.warning("refused a segment: %s", e)
+
+Encoders run the decoder's checks on what they send (a sender learns of a bad
+message at once; whatever an encoder returns decodes). Decoded arrays are read-only
+views of the received bytes: copy one before modifying it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import re
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from common.driving import ActionError, Features, Verdict, validate_action
+from common.segment import Segment
+
+SCHEMA_VERSION = 1
+
+MAX_MESSAGE_BYTES = {
+    "segment": 64 * 1024 * 1024,
+    "state": 64 * 1024,
+    "verdict": 64 * 1024,
+    "ack": 64 * 1024,
+    "metrics": 64 * 1024,
+}
+"""Largest payload accepted (and produced) per message kind, bytes."""
+
+ARRAY_DTYPES = ("uint8", "int8", "int64", "float32", "float64", "bool")
+
+MAX_SEGMENT_STEPS = 10_000
+MAX_STACK = 16
+MAX_FRAME_SIDE = 1024
+MAX_ARRAY_DIMS = 8
+MAX_ID_CHARS = 128
+MAX_TEXT_CHARS = 1024
+MAX_EXTRA_ITEMS = 64
+MAX_METRIC_ITEMS = 256
+
+SEGMENT_MODES = ("demo", "col", "lbb")
+"""Collection modes a segment may name (the actor's backtracker defines them)."""
+
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+# An id becomes a chunk of a Zenoh key expression, which may not hold these.
+_ID_RE = re.compile(r"[^/*$?#\s\x00-\x1f\x7f]{1,%d}" % MAX_ID_CHARS)
+_CONTROL_RE = re.compile(r"[\x00-\x1f\x7f]")
+
+# msgpack's own limits, far above anything valid, so that a hostile length prefix
+# cannot make the parser allocate more than a small multiple of the message.
+_MAX_STR, _MAX_ARRAY, _MAX_MAP = 4 * MAX_TEXT_CHARS, 64, 2 * MAX_METRIC_ITEMS
+
+
+class CodecError(ValueError):
+    """A message that cannot be encoded or was refused on receipt; the text says which field and why."""
+
+
+# -- envelope ---------------------------------------------------------------------------
+
+
+def _pack(kind: str, body: dict) -> bytes:
+    try:
+        data = msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, **body}, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise CodecError(f"{kind}: cannot pack: {e}") from e
+    if len(data) > MAX_MESSAGE_BYTES[kind]:
+        raise CodecError(f"{kind}: message is {len(data)} bytes, over the {MAX_MESSAGE_BYTES[kind]}-byte cap")
+    return data
+
+
+def _refuse_ext(code, data):
+    raise CodecError(f"msgpack extension type {code} is not allowed")
+
+
+def _unpack(data, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
+    """Parse the envelope of a `kind` message and check its keys; return the map."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise CodecError(f"{kind}: expected bytes, got {type(data).__name__}")
+    n, cap = memoryview(data).nbytes, MAX_MESSAGE_BYTES[kind]
+    if n > cap:
+        raise CodecError(f"{kind}: message is {n} bytes, over the {cap}-byte cap")
+    if n == 0:
+        raise CodecError(f"{kind}: empty message")
+    try:
+        obj = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            ext_hook=_refuse_ext,
+            max_str_len=_MAX_STR,
+            max_bin_len=cap,
+            max_array_len=_MAX_ARRAY,
+            max_map_len=_MAX_MAP,
+            max_ext_len=0,
+        )
+    except CodecError:
+        raise
+    except Exception as e:  # msgpack reports truncation, garbage and excess with several types
+        raise CodecError(f"{kind}: not a valid msgpack message ({type(e).__name__}: {e})") from e
+    if not isinstance(obj, dict):
+        raise CodecError(f"{kind}: expected a map, got {type(obj).__name__}")
+    version = obj.get("v")
+    if type(version) is not int:
+        raise CodecError(f"{kind}: missing or non-integer schema version 'v': {version!r}")
+    if version != SCHEMA_VERSION:
+        raise CodecError(f"{kind}: schema version {version}, this build reads {SCHEMA_VERSION}")
+    if obj.get("kind") != kind:
+        raise CodecError(f"expected a {kind!r} message, got kind {obj.get('kind')!r}")
+    keys = set(obj) - {"v", "kind"}
+    missing = set(required) - keys
+    if missing:
+        raise CodecError(f"{kind}: missing fields {sorted(missing)}")
+    unknown = keys - set(required) - set(optional)
+    if unknown:
+        raise CodecError(f"{kind}: unknown fields {sorted(map(str, unknown))}")
+    return obj
+
+
+def _on_receipt(kind: str):
+    """Make a decoder's contract hold: on any input it returns or raises `CodecError`.
+
+    The checks below are meant to catch everything; this turns a check we forgot
+    into a refusal instead of an exception type that would kill a service loop.
+    """
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def decode(data):
+            try:
+                return fn(data)
+            except CodecError:
+                raise
+            except Exception as e:
+                raise CodecError(f"{kind}: malformed message ({type(e).__name__}: {e})") from e
+
+        return decode
+
+    return wrap
+
+
+# -- values -----------------------------------------------------------------------------
+
+
+def _int(v, name: str, lo: int = _INT64_MIN, hi: int = _INT64_MAX) -> int:
+    if isinstance(v, np.integer):
+        v = int(v)
+    if type(v) is not int:  # bool is an int subclass; never a count or an id
+        raise CodecError(f"{name}: expected an integer, got {type(v).__name__}")
+    if not lo <= v <= hi:
+        raise CodecError(f"{name}: {v} outside [{lo}, {hi}]")
+    return v
+
+
+def _float(v, name: str) -> float:
+    if isinstance(v, (np.floating, np.integer)):
+        v = v.item()
+    if type(v) not in (int, float):
+        raise CodecError(f"{name}: expected a number, got {type(v).__name__}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise CodecError(f"{name}: not finite: {v}")
+    return v
+
+
+def _bool(v, name: str) -> bool:
+    if isinstance(v, np.bool_):
+        v = bool(v)
+    if type(v) is not bool:
+        raise CodecError(f"{name}: expected a bool, got {type(v).__name__}")
+    return v
+
+
+def _ident(v, name: str) -> str:
+    """An id that also names a Zenoh key chunk (actor id, role)."""
+    if type(v) is not str:
+        raise CodecError(f"{name}: expected a string, got {type(v).__name__}")
+    if not _ID_RE.fullmatch(v):
+        raise CodecError(f"{name}: {v[:40]!r} is not 1..{MAX_ID_CHARS} characters without / * $ ? # or spaces")
+    return v
+
+
+def _text(v, name: str, max_chars: int = MAX_TEXT_CHARS, empty_ok: bool = True) -> str:
+    if type(v) is not str:
+        raise CodecError(f"{name}: expected a string, got {type(v).__name__}")
+    if len(v) > max_chars or (not v and not empty_ok):
+        raise CodecError(f"{name}: length {len(v)} outside {0 if empty_ok else 1}..{max_chars}")
+    if _CONTROL_RE.search(v):
+        raise CodecError(f"{name}: contains control characters")
+    return v
+
+
+def _scalar(v, name: str) -> bool | int | float | str:
+    """A free-form value (state extras): bool, int64, finite float or short text."""
+    if isinstance(v, np.generic):
+        v = v.item()
+    if type(v) is bool:
+        return v
+    if type(v) is int:
+        return _int(v, name)
+    if type(v) is float:
+        return _float(v, name)
+    if type(v) is str:
+        return _text(v, name)
+    raise CodecError(f"{name}: expected bool, int, float or str, got {type(v).__name__}")
+
+
+def _key_map(v, name: str, max_items: int) -> dict:
+    if not isinstance(v, Mapping):
+        raise CodecError(f"{name}: expected a map, got {type(v).__name__}")
+    if len(v) > max_items:
+        raise CodecError(f"{name}: {len(v)} items, at most {max_items}")
+    for k in v:
+        _text(k, f"{name} key", max_chars=MAX_ID_CHARS, empty_ok=False)
+    return v
+
+
+# -- arrays -----------------------------------------------------------------------------
+
+
+def encode_array(a: np.ndarray) -> dict:
+    """``{"dtype", "shape", "data"}`` of an array with a dtype from `ARRAY_DTYPES`, bytes little-endian."""
+    a = np.asarray(a)
+    if a.dtype.name not in ARRAY_DTYPES:
+        raise CodecError(f"array dtype {a.dtype} is not one of {ARRAY_DTYPES}")
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    # A uint8 view of the array's own memory: packed without an extra copy.
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.reshape(-1).view(np.uint8).data}
+
+
+def decode_array(obj, name: str, dtype: str | None = None, ndim: int | None = None, max_shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """The array an `encode_array` map describes, checked before any memory is used.
+
+    ``dtype``/``ndim`` are what the field must be; ``max_shape`` caps each axis. The
+    shape's byte count must equal the data's length exactly. The result is a
+    read-only view of the message's bytes.
+    """
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        keys = sorted(map(str, obj)) if isinstance(obj, dict) else type(obj).__name__
+        raise CodecError(f"{name}: expected an array map with keys dtype, shape, data, got {keys}")
+    dt, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if type(dt) is not str or dt not in ARRAY_DTYPES:
+        raise CodecError(f"{name}: dtype {dt!r} is not one of {ARRAY_DTYPES}")
+    if dtype is not None and dt != dtype:
+        raise CodecError(f"{name}: dtype {dt}, expected {dtype}")
+    if type(shape) is not list or len(shape) > MAX_ARRAY_DIMS:
+        raise CodecError(f"{name}: shape must be a list of at most {MAX_ARRAY_DIMS} integers, got {shape!r:.80}")
+    if ndim is not None and len(shape) != ndim:
+        raise CodecError(f"{name}: shape {shape} has {len(shape)} dimensions, expected {ndim}")
+    count = 1
+    for axis, d in enumerate(shape):
+        if type(d) is not int or d < 0:
+            raise CodecError(f"{name}: shape {shape} axis {axis} is not a non-negative integer")
+        if max_shape is not None and d > max_shape[axis]:
+            raise CodecError(f"{name}: shape {shape} axis {axis} is {d}, at most {max_shape[axis]}")
+        count *= d  # Python ints: a hostile shape cannot overflow this
+    # A receiver always sees bytes; an encoder checks its own uint8 memoryview without copying it.
+    if not (type(data) is bytes or (isinstance(data, memoryview) and data.format == "B" and data.ndim == 1)):
+        raise CodecError(f"{name}: data must be bytes, got {type(data).__name__}")
+    np_dtype = np.dtype(dt).newbyteorder("<")
+    if count * np_dtype.itemsize != len(data):
+        raise CodecError(f"{name}: shape {shape} of {dt} needs {count * np_dtype.itemsize} bytes, got {len(data)}")
+    if dt == "bool" and data and max(data) > 1:
+        # numpy would take any non-zero byte as a bool whose ~ and == misbehave.
+        raise CodecError(f"{name}: bool data holds bytes other than 0 and 1")
+    arr = np.frombuffer(data, dtype=np_dtype).reshape(shape)
+    if sys.byteorder != "little":
+        arr = arr.astype(np_dtype.newbyteorder("="))
+    return arr
+
+
+# -- segments ---------------------------------------------------------------------------
+
+_L, _F = MAX_SEGMENT_STEPS, MAX_FRAME_SIDE
+_SEGMENT_SCALARS = ("segment_id", "actor_id", "episode", "mode", "stack")
+_SEGMENT_ARRAYS = {  # name: (dtype, per-axis caps); `Segment.validate` then checks they agree
+    "steps": ("int64", (_L,)),
+    "frames": ("uint8", (MAX_STACK - 1 + _L, _F, _F)),
+    "speed": ("float32", (_L,)),
+    "command": ("int8", (_L,)),
+    "action": ("float32", (_L, 2)),
+    "label": ("float32", (_L, 2)),
+    "labelled": ("bool", (_L,)),
+    "backtracked": ("bool", (_L,)),
+    "driver": ("uint8", (_L,)),
+    "policy_version": ("int64", (_L,)),
+    "sim_time": ("float64", (_L,)),
+    "distance": ("float64", (_L,)),
+}
+
+
+def _segment_fields_known() -> None:
+    names = {f.name for f in dataclasses.fields(Segment)}
+    known = set(_SEGMENT_SCALARS) | set(_SEGMENT_ARRAYS)
+    if names != known:
+        raise CodecError(f"Segment fields {sorted(names ^ known)} are not in the codec's schema; update common/codec.py and SCHEMA_VERSION")
+
+
+def _segment_from_body(body: dict) -> Segment:
+    seg_id = _text(body["segment_id"], "segment.segment_id", max_chars=2 * MAX_ID_CHARS, empty_ok=False)
+    where = f"segment {seg_id!r}"
+    mode = body["mode"]
+    if type(mode) is not str or mode not in SEGMENT_MODES:
+        raise CodecError(f"{where}: mode {mode!r:.40} is not one of {SEGMENT_MODES}")
+    arrays = {}
+    for name, (dtype, caps) in _SEGMENT_ARRAYS.items():
+        arrays[name] = decode_array(body[name], f"{where}.{name}", dtype=dtype, ndim=len(caps), max_shape=caps)
+    frames = arrays["frames"]
+    if frames.shape[1] == 0 or frames.shape[2] == 0:
+        raise CodecError(f"{where}.frames: empty frames {list(frames.shape)}")
+    seg = Segment(
+        segment_id=seg_id,
+        actor_id=_ident(body["actor_id"], f"{where}.actor_id"),
+        episode=_int(body["episode"], f"{where}.episode", lo=0),
+        mode=mode,
+        stack=_int(body["stack"], f"{where}.stack", lo=1, hi=MAX_STACK),
+        **arrays,
+    )
+    try:
+        seg.validate()
+    except ValueError as e:
+        raise CodecError(f"{where}: {e}") from e
+    return seg
+
+
+def encode_segment(seg: Segment) -> bytes:
+    """A segment's bytes for `learner/ingest` and the data set's log; refuses an invalid segment."""
+    _segment_fields_known()
+    body = {name: encode_array(getattr(seg, name)) for name in _SEGMENT_ARRAYS}
+    body.update(segment_id=seg.segment_id, actor_id=seg.actor_id, mode=seg.mode)
+    body["episode"] = _int(seg.episode, "segment.episode")
+    body["stack"] = _int(seg.stack, "segment.stack")
+    _segment_from_body(body)
+    return _pack("segment", body)
+
+
+@_on_receipt("segment")
+def decode_segment(data: bytes) -> Segment:
+    """The `Segment` in ``data``; sizes are checked before arrays are built, then `Segment.validate`."""
+    return _segment_from_body(_unpack(data, "segment", _SEGMENT_SCALARS + tuple(_SEGMENT_ARRAYS)))
+
+
+# -- per-step state (actor -> overseer, monitor) -----------------------------------------
+
+
+@dataclass(frozen=True)
+class StateMessage:
+    """One step of one vehicle as the actor publishes it on `actor/<id>/state`."""
+
+    actor_id: str
+    episode: int
+    features: Features
+    """The privileged features of the step (`features.step` is the step index)."""
+    policy_version: int
+    """Version of the weights driving the vehicle."""
+    driver: int
+    """DRIVER_POLICY or DRIVER_EXPERT: who drove this step."""
+    extra: dict = field(default_factory=dict)
+    """Free-form telemetry for the monitor, str -> bool | int | finite float | short str (e.g. "subgoal_distance")."""
+
+
+_FEATURE_KINDS = {"int": _int, "float": _float, "bool": _bool}
+
+
+def _features_body(values, name: str) -> dict:
+    """Features fields checked by their annotated type (read at call time: Features may grow)."""
+    if not isinstance(values, Mapping):
+        raise CodecError(f"{name}: expected a map, got {type(values).__name__}")
+    spec = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type)) for f in dataclasses.fields(Features)}
+    missing, unknown = spec.keys() - values.keys(), values.keys() - spec.keys()
+    if missing or unknown:
+        raise CodecError(f"{name}: missing fields {sorted(missing)}, unknown fields {sorted(map(str, unknown))}")
+    out = {}
+    for n, kind in spec.items():
+        check = _FEATURE_KINDS.get(kind)
+        if check is None:
+            raise CodecError(f"{name}.{n}: the codec does not know the annotated type {kind!r}")
+        out[n] = check(values[n], f"{name}.{n}")
+    return out
+
+
+def _state_from_body(body: dict) -> StateMessage:
+    actor_id = _ident(body["actor_id"], "state.actor_id")
+    where = f"state of {actor_id}"
+    extra = _key_map(body.get("extra", {}), f"{where}.extra", MAX_EXTRA_ITEMS)
+    return StateMessage(
+        actor_id=actor_id,
+        episode=_int(body["episode"], f"{where}.episode", lo=0),
+        features=Features(**_features_body(body["features"], f"{where}.features")),
+        policy_version=_int(body["policy_version"], f"{where}.policy_version"),
+        driver=_int(body["driver"], f"{where}.driver", lo=0, hi=1),
+        extra={k: _scalar(v, f"{where}.extra.{k}") for k, v in extra.items()},
+    )
+
+
+def encode_state(actor_id: str, episode: int, features: Features, extra: Mapping | None = None, *, policy_version: int, driver: int) -> bytes:
+    """One step's telemetry for `actor/<id>/state`."""
+    if not isinstance(features, Features):
+        raise CodecError(f"state.features: expected Features, got {type(features).__name__}")
+    raw = {f.name: getattr(features, f.name) for f in dataclasses.fields(Features)}
+    msg = _state_from_body(
+        {"actor_id": actor_id, "episode": episode, "features": raw, "policy_version": policy_version, "driver": driver, "extra": dict(extra or {})}
+    )
+    return _pack(
+        "state",
+        {
+            "actor_id": msg.actor_id,
+            "episode": msg.episode,
+            "features": {f.name: getattr(msg.features, f.name) for f in dataclasses.fields(Features)},
+            "policy_version": msg.policy_version,
+            "driver": msg.driver,
+            "extra": msg.extra,
+        },
+    )
+
+
+@_on_receipt("state")
+def decode_state(data: bytes) -> StateMessage:
+    return _state_from_body(_unpack(data, "state", ("actor_id", "episode", "features", "policy_version", "driver"), ("extra",)))
+
+
+# -- verdicts (overseer -> actor) ---------------------------------------------------------
+
+
+def _verdict_from_body(body: dict) -> tuple[str, Verdict]:
+    actor_id = _ident(body["actor_id"], "verdict.actor_id")
+    where = f"verdict for {actor_id}"
+    action = body["action"]
+    if action is not None:
+        if type(action) not in (list, tuple) or len(action) != 2:
+            raise CodecError(f"{where}.action: expected [steer, brake] or nil, got {action!r:.60}")
+        try:
+            action = validate_action([_float(a, f"{where}.action") for a in action])
+        except ActionError as e:
+            raise CodecError(f"{where}.action: {e}") from e
+    try:
+        verdict = Verdict(
+            episode=_int(body["episode"], f"{where}.episode", lo=0),
+            step=_int(body["step"], f"{where}.step", lo=0),
+            takeover=_bool(body["takeover"], f"{where}.takeover"),
+            danger=_bool(body["danger"], f"{where}.danger"),
+            action=action,
+        )
+    except ValueError as e:
+        if isinstance(e, CodecError):
+            raise
+        raise CodecError(f"{where}: {e}") from e
+    return actor_id, verdict
+
+
+def encode_verdict(actor_id: str, verdict: Verdict) -> bytes:
+    """The overseer's verdict for `overseer/<id>/command`; the action must be legal."""
+    action = verdict.action
+    if action is not None:
+        action = np.asarray(action).tolist() if isinstance(action, np.ndarray) else action
+    body = {"actor_id": actor_id, "episode": verdict.episode, "step": verdict.step, "takeover": verdict.takeover, "danger": verdict.danger, "action": action}
+    _, checked = _verdict_from_body(body)
+    body.update(episode=checked.episode, step=checked.step, takeover=checked.takeover, danger=checked.danger)
+    body["action"] = None if checked.action is None else [float(a) for a in checked.action]
+    return _pack("verdict", body)
+
+
+@_on_receipt("verdict")
+def decode_verdict(data: bytes) -> tuple[str, Verdict]:
+    """``(actor_id, Verdict)``; the action, when present, is float32 and passed `validate_action`."""
+    return _verdict_from_body(_unpack(data, "verdict", ("actor_id", "episode", "step", "takeover", "danger", "action")))
+
+
+# -- ingest acknowledgements (learner -> actor) ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ack:
+    """The learner's reply to one ingest query.
+
+    ``stored``: this query's segment was written to the durable data set;
+    ``duplicate``: the data set already held it. Either way the actor may forget
+    the segment (`durable`); neither means the learner refused it (``reason``).
+    """
+
+    segment_id: str
+    stored: bool
+    duplicate: bool
+    reason: str = ""
+
+    @property
+    def durable(self) -> bool:
+        return self.stored or self.duplicate
+
+
+def _ack_from_body(body: dict) -> Ack:
+    seg_id = _text(body["segment_id"], "ack.segment_id", max_chars=2 * MAX_ID_CHARS, empty_ok=False)
+    return Ack(
+        segment_id=seg_id,
+        stored=_bool(body["stored"], f"ack of {seg_id!r}.stored"),
+        duplicate=_bool(body["duplicate"], f"ack of {seg_id!r}.duplicate"),
+        reason=_text(body.get("reason", ""), f"ack of {seg_id!r}.reason"),
+    )
+
+
+def encode_ack(segment_id: str, stored: bool, duplicate: bool, reason: str = "") -> bytes:
+    ack = _ack_from_body({"segment_id": segment_id, "stored": stored, "duplicate": duplicate, "reason": reason})
+    return _pack("ack", dataclasses.asdict(ack))
+
+
+@_on_receipt("ack")
+def decode_ack(data: bytes) -> Ack:
+    return _ack_from_body(_unpack(data, "ack", ("segment_id", "stored", "duplicate"), ("reason",)))
+
+
+# -- metrics (all -> monitor) -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MetricsMessage:
+    """A batch of named values from one service, for `<role>/<id>/metrics`."""
+
+    role: str
+    id: str
+    values: dict
+    """str -> int | finite float | short str, e.g. {"losses/total": 0.3, "perf/samples_per_s": 1800.0}."""
+
+
+def _metric(v, name: str) -> int | float | str:
+    if isinstance(v, np.generic):
+        v = v.item()
+    if type(v) is bool:  # a flag plots as 0/1
+        return int(v)
+    if type(v) is int:
+        return _int(v, name)
+    if type(v) is float:
+        return _float(v, name)
+    if type(v) is str:
+        return _text(v, name)
+    raise CodecError(f"{name}: expected int, float or str, got {type(v).__name__}")
+
+
+def _metrics_from_body(body: dict) -> MetricsMessage:
+    role = _ident(body["role"], "metrics.role")
+    ident = _ident(body["id"], "metrics.id")
+    where = f"metrics of {role}/{ident}"
+    values = _key_map(body["values"], f"{where}.values", MAX_METRIC_ITEMS)
+    return MetricsMessage(role=role, id=ident, values={k: _metric(v, f"{where}.values.{k}") for k, v in values.items()})
+
+
+def encode_metrics(role: str, id: str, values: Mapping) -> bytes:  # noqa: A002 - the key space's word
+    msg = _metrics_from_body({"role": role, "id": id, "values": dict(values) if isinstance(values, Mapping) else values})
+    return _pack("metrics", {"role": msg.role, "id": msg.id, "values": msg.values})
+
+
+@_on_receipt("metrics")
+def decode_metrics(data: bytes) -> MetricsMessage:
+    return _metrics_from_body(_unpack(data, "metrics", ("role", "id", "values")))

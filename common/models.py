@@ -1,0 +1,337 @@
+"""The policies: the image encoder ψ, Codevilla's branched policy and the paper's
+hierarchical sub-goal policy (top level φ̂_k, goal encoder φ, bottom level π).
+
+Everything here is pure torch. The learner builds a model with
+``build_model(ModelSettings(...))``, trains it on uint8 frame stacks that it first
+passes through `random_shift`, and publishes its weights (`common.weights`); an
+actor builds the same model from the same settings, loads the weights and drives
+with ``act(model, frames, speed, command)``::
+
+    model = build_model(ModelSettings(policy="subgoal"))
+    steer, brake_logit = model(frames, speed, command)        # training, batched
+    action = act(model, obs_stack, speed=12.0, command=0)     # inference, one step
+
+A command c_t ∈ {0 … n_commands − 1} (`common.driving.COMMAND_*`) switches between
+branches: every branch runs, and `torch.gather` picks the one each sample asked
+for, so only that branch receives gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common.driving import validate_action
+
+
+@dataclass
+class ModelSettings:
+    """Shape of a policy network; the learner and every actor must agree on it."""
+
+    frame_stack: int = 4
+    """S: grayscale frames per observation, newest last."""
+    frame_size: int = 84
+    """H = W of each frame, pixels."""
+    encoder: str = "small"
+    """ψ's convolutional trunk: "small" (Nature-DQN, trains on a CPU) or "resnet" (a residual CNN, for GPUs)."""
+    feature_dim: int = 256
+    """Size of the state embedding s_t = ψ(o_t)."""
+    goal_dim: int = 64
+    """Size of the sub-goal embeddings ĝ_{t+k} and g_{t+k}."""
+    hidden: int = 256
+    """Width of every MLP hidden layer."""
+    dropout: float = 0.5
+    """Dropout after each fully-connected hidden layer (the paper uses 50%)."""
+    n_commands: int = 3
+    """Number of commands, hence branches (follow/left/right; the truck uses 4)."""
+    policy: str = "branched"
+    """"branched" (Codevilla et al.) or "subgoal" (the paper's hierarchy)."""
+    speed_scale: float = 0.05
+    """Multiplies the speed (m/s) before it joins the conv features, so typical speeds land near 1."""
+
+    def __post_init__(self) -> None:
+        if self.encoder not in TRUNKS:
+            raise ValueError(f"encoder must be one of {sorted(TRUNKS)}, got {self.encoder!r}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {sorted(POLICIES)}, got {self.policy!r}")
+        for name in ("frame_stack", "frame_size", "feature_dim", "goal_dim", "hidden", "n_commands"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int, dropout: float) -> nn.Sequential:
+    """Three fully-connected layers, ELU and dropout after each hidden one (paper, Implementation details)."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden),
+        nn.ELU(),
+        nn.Dropout(dropout),
+        nn.Linear(hidden, hidden),
+        nn.ELU(),
+        nn.Dropout(dropout),
+        nn.Linear(hidden, out_dim),
+    )
+
+
+def _steer_brake(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # Steer is bounded like the action space; brake stays a logit so the loss can use
+    # the numerically stable BCE-with-logits.
+    return torch.tanh(out[..., 0]), out[..., 1]
+
+
+# ---------------------------------------------------------------------------- ψ
+
+
+class SmallTrunk(nn.Module):
+    """Nature-DQN convolutions: 32 8×8/4, 64 4×4/2, 64 3×3/1."""
+
+    def __init__(self, frame_stack: int, frame_size: int) -> None:
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(frame_stack, 32, 8, stride=4),
+            nn.ELU(),
+            nn.Conv2d(32, 64, 4, stride=2),
+            nn.ELU(),
+            nn.Conv2d(64, 64, 3, stride=1),
+            nn.ELU(),
+            nn.Flatten(),
+        )
+        side = ((frame_size - 8) // 4 + 1 - 4) // 2 + 1 - 2
+        if frame_size < 8 or side < 1:
+            raise ValueError(f"the small encoder needs frame_size >= 36, got {frame_size}")
+        self.out_dim = 64 * side * side
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.convs(x)
+
+
+class ResidualBlock(nn.Module):
+    """Two 3×3 convolutions with an identity (or 1×1 projection) shortcut."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1, bias=False)
+        self.norm1 = nn.GroupNorm(8, out_ch)
+        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False)
+        self.norm2 = nn.GroupNorm(8, out_ch)
+        self.shortcut = (
+            nn.Identity()
+            if stride == 1 and in_ch == out_ch
+            else nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False), nn.GroupNorm(8, out_ch))
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.elu(self.norm1(self.conv1(x)))
+        y = self.norm2(self.conv2(y))
+        return F.elu(y + self.shortcut(x))
+
+
+class ResidualTrunk(nn.Module):
+    """A ResNet-18-like trunk, narrower, sized for 84×84 inputs.
+
+    Stands in for the paper's ResNet-50 without torchvision. GroupNorm, not
+    BatchNorm: the actor runs at batch 1 on a different state distribution from the
+    learner's batches, and GroupNorm behaves the same in both (and has no buffers).
+    """
+
+    def __init__(self, frame_stack: int, frame_size: int, widths: tuple[int, ...] = (64, 128, 256)) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [
+            nn.Conv2d(frame_stack, 32, 5, stride=2, padding=2, bias=False),
+            nn.GroupNorm(8, 32),
+            nn.ELU(),
+        ]
+        in_ch = 32
+        for width in widths:
+            layers += [ResidualBlock(in_ch, width, stride=2), ResidualBlock(width, width, stride=1)]
+            in_ch = width
+        layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+        self.body = nn.Sequential(*layers)
+        self.out_dim = in_ch
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+
+TRUNKS: dict[str, type[nn.Module]] = {"small": SmallTrunk, "resnet": ResidualTrunk}
+
+
+class Encoder(nn.Module):
+    """ψ: frame stack [B, S, H, W] (uint8, or float on the same 0–255 scale) and speed [B] → s_t [B, feature_dim]."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.trunk = TRUNKS[settings.encoder](settings.frame_stack, settings.frame_size)
+        # Speed joins after the convolutions: it is a scalar, not an image feature.
+        self.project = nn.Linear(self.trunk.out_dim + 1, settings.feature_dim)
+
+    def forward(self, frames: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        s = self.settings
+        expected = (s.frame_stack, s.frame_size, s.frame_size)
+        if frames.dim() != 4 or tuple(frames.shape[1:]) != expected:
+            raise ValueError(f"frames must be [B, {expected[0]}, {expected[1]}, {expected[2]}], got {list(frames.shape)}")
+        x = frames.to(torch.float32) / 255.0
+        v = speed.to(device=x.device, dtype=torch.float32).reshape(-1, 1) * s.speed_scale
+        return F.elu(self.project(torch.cat([self.trunk(x), v], dim=1)))
+
+
+# ------------------------------------------------------------ branches by command
+
+
+class Branches(nn.Module):
+    """One MLP per command; each sample gets the output of the branch its command selects."""
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int, n_branches: int, dropout: float) -> None:
+        super().__init__()
+        self.branches = nn.ModuleList(mlp(in_dim, hidden, out_dim, dropout) for _ in range(n_branches))
+
+    def forward(self, x: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        out = torch.stack([branch(x) for branch in self.branches], dim=1)  # [B, n, out]
+        index = command.to(device=out.device, dtype=torch.long).reshape(-1, 1, 1).expand(-1, 1, out.shape[2])
+        return out.gather(1, index).squeeze(1)
+
+
+class BranchedPolicy(nn.Module):
+    """Codevilla et al.'s branched conditional imitation: ψ, then a (steer, brake) MLP per command."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.encoder = Encoder(settings)
+        self.heads = Branches(settings.feature_dim, settings.hidden, 2, settings.n_commands, settings.dropout)
+
+    def forward(self, frames: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(steer [B] in [-1, 1], brake logit [B])."""
+        return _steer_brake(self.heads(self.encoder(frames, speed), command))
+
+
+# ---------------------------------------------------------------- the hierarchy
+
+
+class TopPolicy(nn.Module):
+    """φ̂_k(s_t, c_t) → ĝ_{t+k}: the sub-goal k steps ahead, one MLP branch per command."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.net = Branches(settings.feature_dim, settings.hidden, settings.goal_dim, settings.n_commands, settings.dropout)
+
+    def forward(self, state: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        return self.net(state, command)
+
+
+class GoalEncoder(nn.Module):
+    """φ(s_{t+k}) → g_{t+k}: the goal embedding of a state actually reached (hindsight)."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.net = mlp(settings.feature_dim, settings.hidden, settings.goal_dim, settings.dropout)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.net(state)
+
+
+class BottomPolicy(nn.Module):
+    """π(s_t, g) → (steer, brake logit): the inverse-dynamics policy that reaches a sub-goal."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.net = mlp(settings.feature_dim + settings.goal_dim, settings.hidden, 2, settings.dropout)
+
+    def forward(self, state: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return _steer_brake(self.net(torch.cat([state, goal], dim=1)))
+
+
+class SubgoalPolicy(nn.Module):
+    """π(o_t, c_t) = π(ψ(o_t), φ̂_k(ψ(o_t), c_t)) (paper Eq. 1–2); φ is used only in training."""
+
+    def __init__(self, settings: ModelSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.encoder = Encoder(settings)
+        self.top = TopPolicy(settings)
+        self.goal_encoder = GoalEncoder(settings)
+        self.bottom = BottomPolicy(settings)
+
+    def forward(self, frames: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The inference path ψ → φ̂_k → π: (steer [B] in [-1, 1], brake logit [B])."""
+        state = self.encoder(frames, speed)
+        return self.bottom(state, self.top(state, command))
+
+    def subgoal(self, frames: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        """ĝ_{t+k} = φ̂_k(ψ(o_t), c_t), [B, goal_dim]."""
+        return self.top(self.encoder(frames, speed), command)
+
+    def goal(self, frames: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """g = φ(ψ(o)), [B, goal_dim]."""
+        return self.goal_encoder(self.encoder(frames, speed))
+
+    def act_from(self, state: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """π(s_t, g) for an already encoded state and any goal embedding."""
+        return self.bottom(state, goal)
+
+
+POLICIES: dict[str, type[nn.Module]] = {"branched": BranchedPolicy, "subgoal": SubgoalPolicy}
+
+
+def build_model(settings: ModelSettings) -> nn.Module:
+    """The policy that ``settings.policy`` names, freshly initialised (seed torch first for reproducibility)."""
+    return POLICIES[settings.policy](settings)
+
+
+@torch.no_grad()
+def act(model: nn.Module, frames: np.ndarray, speed: float, command: int) -> np.ndarray:
+    """One step of inference: uint8 frames [S, H, W] → float32 ``[steer, brake]``.
+
+    Runs in eval mode (no dropout) and puts the model's previous mode back, so a
+    learner can call it on the model it is training. Brake is 1 where
+    sigmoid(logit) ≥ 0.5, i.e. logit ≥ 0.
+    """
+    n = model.settings.n_commands
+    if not isinstance(command, (int, np.integer)) or not 0 <= int(command) < n:
+        raise ValueError(f"command must be an int in [0, {n}), got {command!r}")
+    device = next(model.parameters()).device
+    x = torch.from_numpy(np.ascontiguousarray(frames)).unsqueeze(0).to(device)
+    v = torch.tensor([float(speed)], dtype=torch.float32, device=device)
+    c = torch.tensor([int(command)], dtype=torch.long, device=device)
+    was_training = model.training
+    model.eval()
+    try:
+        steer, brake_logit = model(x, v, c)
+    finally:
+        model.train(was_training)
+    steer_value = float(np.clip(steer.item(), -1.0, 1.0))
+    brake_value = 1.0 if brake_logit.item() >= 0.0 else 0.0
+    # NaN survives the clip; validate_action turns it into an error rather than a command.
+    return validate_action([steer_value, brake_value])
+
+
+def random_shift(frames: torch.Tensor, pad: int = 4, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random-shift augmentation: replicate-pad each frame by ``pad`` pixels, crop back at a random offset.
+
+    Shifts are drawn per sample and shared by all S frames of that sample, so the
+    motion between stacked frames is unchanged. Works on any dtype ([B, S, H, W]) and
+    returns the same dtype: replicate padding followed by a crop is the same as
+    clamping the source indices, so nothing is padded or converted.
+    """
+    if pad < 0:
+        raise ValueError(f"pad must be >= 0, got {pad}")
+    if frames.dim() != 4:
+        raise ValueError(f"frames must be [B, S, H, W], got {list(frames.shape)}")
+    if pad == 0:
+        return frames
+    b, s, h, w = frames.shape
+    device = frames.device
+    draw_device = generator.device if generator is not None else torch.device("cpu")
+    shift = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator, device=draw_device).to(device) - pad
+    rows = (torch.arange(h, device=device) + shift[:, :1]).clamp_(0, h - 1)  # [B, H]
+    cols = (torch.arange(w, device=device) + shift[:, 1:]).clamp_(0, w - 1)  # [B, W]
+    batch = torch.arange(b, device=device).reshape(b, 1, 1, 1)
+    stack = torch.arange(s, device=device).reshape(1, s, 1, 1)
+    return frames[batch, stack, rows[:, None, :, None], cols[:, None, None, :]]

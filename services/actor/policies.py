@@ -1,0 +1,45 @@
+"""Scripted policies: deliberately poor drivers for exercising the overseer.
+
+Learned policies live in `common.models`; these need no weights. Each has the
+`Policy` shape the actor expects: a `version` (always 0) and `act(observation)`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ZeroPolicy:
+    """Never steers, never brakes: leaves the lane at the first bend or rear-ends the car ahead."""
+
+    version = 0
+
+    def act(self, observation: dict) -> np.ndarray:
+        return np.zeros(2, dtype=np.float32)
+
+
+class RandomPolicy:
+    """Steers uniformly at random in ±max_steer, holding each choice for 1-5 steps; never brakes."""
+
+    version = 0
+
+    def __init__(self, seed: int = 0, max_steer: float = 0.3):
+        self._rng = np.random.default_rng(seed)
+        self._max_steer = max_steer
+        self._steer, self._left = 0.0, 0
+
+    def act(self, observation: dict) -> np.ndarray:
+        if self._left == 0:
+            self._steer = float(self._rng.uniform(-self._max_steer, self._max_steer))
+            self._left = int(self._rng.integers(1, 6))
+        self._left -= 1
+        return np.array([self._steer, 0.0], dtype=np.float32)
+
+
+SCRIPTED = {"zero": ZeroPolicy, "random": RandomPolicy}
+
+
+def scripted_policy(name: str, seed: int = 0):
+    if name not in SCRIPTED:
+        raise ValueError(f"unknown scripted policy {name!r}; choose one of {sorted(SCRIPTED)}")
+    return RandomPolicy(seed) if name == "random" else SCRIPTED[name]()

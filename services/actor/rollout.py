@@ -1,0 +1,60 @@
+"""Roll a scripted policy out under the delayed overseer and count what each mode keeps.
+
+This is the data side of the paper on its own, with no learning: how often the
+overseer steps in for a given driver and reaction delay, whether anything gets past
+it, and how many labelled frames demo, col and lbb would send to the learner.
+`lfi rollout` is its command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from common.metrics import RolloutMetrics
+from services.actor.actor import Actor, LocalOverseerLink
+from services.actor.backtracker import MODES, BacktrackSettings, Backtracker
+from services.actor.highway import DrivingEnv, WorldSettings
+from services.actor.policies import scripted_policy
+from services.overseer.overseer import Overseer, OverseerSettings
+
+
+@dataclass
+class RolloutSettings:
+    world: WorldSettings = field(default_factory=WorldSettings)
+    overseer: OverseerSettings = field(default_factory=OverseerSettings)
+    backtrack: BacktrackSettings = field(default_factory=BacktrackSettings)
+    policy: str = "random"
+    """Scripted driver: random (wandering steering) or zero (never steers or brakes)."""
+    minutes: float = 3.0
+    """Simulated minutes to drive."""
+
+
+def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
+    """Drive `settings.minutes` of simulated time; the metrics include frames kept per mode."""
+    world = settings.world
+    overseer_settings = dataclasses.replace(settings.overseer, policy_hz=world.policy_hz)
+    env = DrivingEnv(world)
+    kept = {mode: 0 for mode in MODES}
+
+    def counter(mode):
+        def sink(segment):
+            kept[mode] += segment.n_labelled
+
+        return sink
+
+    adders = [Backtracker(dataclasses.replace(settings.backtrack, mode=m), counter(m), "rollout") for m in MODES]
+    actor = Actor(
+        "rollout",
+        env,
+        scripted_policy(settings.policy, world.seed),
+        LocalOverseerLink(Overseer(overseer_settings), "rollout"),
+        adders,
+        on_step=on_step,
+    )
+    try:
+        metrics = actor.run(settings.minutes * 60.0)
+    finally:
+        env.close()
+    metrics.kept = kept
+    return metrics

@@ -1,0 +1,404 @@
+"""The learner's durable data set and the sampler that draws training batches from it.
+
+`SegmentStore` owns ``<dir>/segments.log`` (e.g. ``runs/<run>/dataset/``): an
+append-only log holding each ingested segment exactly once, written and fsynced
+before `add` returns, so the learner may acknowledge a segment as soon as `add` does.
+`Sampler` indexes the stored segments' steps for the two policies' losses and grows
+as segments arrive. The learner's loop::
+
+    store = SegmentStore(run_dir / "dataset")      # reloads what earlier runs stored
+    sampler = Sampler.from_store(store)
+    ...
+    segment = decode_segment(payload)
+    added = store.add(segment)                     # False: already stored (a resend)
+    if added:
+        sampler.add(store.get(segment.segment_id))
+    reply(encode_ack(segment.segment_id, stored=added, duplicate=not added))
+    batch = sampler.sample_subgoal(64, k=5, rng=rng)
+"""
+
+from __future__ import annotations
+
+import fcntl
+import logging
+import mmap
+import os
+import struct
+import zlib
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from common.codec import MAX_MESSAGE_BYTES, decode_segment, encode_segment
+from common.segment import Segment
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"LFIS"
+HEADER = struct.Struct("<4sQI")
+"""magic, payload length, crc32 of the payload."""
+LOG_NAME = "segments.log"
+MAX_RECORD_PAYLOAD = MAX_MESSAGE_BYTES["segment"]
+
+
+class DatasetError(RuntimeError):
+    """The data set cannot be opened or written as asked."""
+
+
+class SegmentStore:
+    """Every segment the learner has ingested, once each, durable.
+
+    On disk, ``<dir>/segments.log`` is a sequence of records ``magic b"LFIS" |
+    payload length, u64 LE | crc32(payload), u32 LE | payload``, the payload being
+    `common.codec.encode_segment`'s bytes. `add` appends one record and fsyncs before
+    it returns. Opening scans the log from the start. A record with a bad header or
+    checksum is skipped: the scan resumes at the next offset holding a whole valid
+    record (the magic, an in-bounds length and a matching crc), so a flipped bit in
+    one record's payload or crc costs that record only, and a damaged length field no
+    more, since records are found by their magic and trusted by their crc. If no valid
+    record follows, the bad bytes are a torn tail (a write a crash cut short): the file
+    is truncated to the end of the last good record, so the next append starts on a
+    record boundary. Damage in the middle is left in place and logged on each open,
+    never rewritten, so opening a data set destroys nothing that could still be
+    examined. A record that passes its checksum yet does not decode is no accident of
+    storage but an incompatible writer: opening fails with `DatasetError` rather than
+    train on a silently smaller data set. One process writes a data set at a time (an
+    exclusive ``flock``, released by `close`). Segments are held in memory, fine for
+    this project's data sets (at most ~100k steps).
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.log_path = self.path / LOG_NAME
+        created = not self.log_path.exists()
+        self._fd: int | None = os.open(self.log_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._fd)
+            self._fd = None
+            raise DatasetError(f"{self.log_path} is open for writing elsewhere (another learner, or a store not closed)") from None
+        if created:
+            _fsync_dir(self.path)  # the new file's name must survive a crash too
+        self._segments: dict[str, Segment] = {}
+        self._labelled = 0
+        try:
+            self._end = self._load()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- reading -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._segments)
+
+    def __contains__(self, segment_id: str) -> bool:
+        return segment_id in self._segments
+
+    def ids(self) -> list[str]:
+        """Segment ids in the order they were stored."""
+        return list(self._segments)
+
+    def get(self, segment_id: str) -> Segment:
+        """The stored segment (arrays read-only); KeyError if it is not stored."""
+        return self._segments[segment_id]
+
+    def segments(self) -> Iterator[Segment]:
+        """The stored segments in the order they were stored."""
+        return iter(list(self._segments.values()))
+
+    def n_labelled(self) -> int:
+        """Labelled steps over all segments: the paper's "data samples used"."""
+        return self._labelled
+
+    def n_steps(self) -> int:
+        return sum(len(s) for s in self._segments.values())
+
+    # -- writing -------------------------------------------------------------------------
+    def add(self, seg: Segment) -> bool:
+        """Store ``seg`` durably; False (and nothing written) if its id is already stored.
+
+        Raises `common.codec.CodecError` for a segment that does not validate, and
+        OSError if the disk refuses the write (then nothing of it remains in the log).
+        """
+        if self._fd is None:
+            raise DatasetError(f"{self.log_path}: store is closed")
+        stored = self._segments.get(seg.segment_id)
+        if stored is not None:
+            if not stored.equals(seg):
+                # Ids are "<actor>/<episode>/<first step>": a clash with other content means
+                # an actor reused episode numbers (a restart?), and its new data is lost.
+                log.warning("%s: segment %r re-sent with different content; keeping the stored one", self.log_path, seg.segment_id)
+            return False
+        payload = encode_segment(seg)
+        record = HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
+        try:
+            _write_all(self._fd, record, self._end)
+            os.fsync(self._fd)
+        except BaseException:
+            # A partial record would be recovered as a torn tail on reopen, but cutting
+            # it here keeps appends after a transient failure on record boundaries.
+            try:
+                os.ftruncate(self._fd, self._end)
+            except OSError:
+                log.exception("%s: could not cut a failed write back to offset %d", self.log_path, self._end)
+            raise
+        self._end += len(record)
+        # Keep the decoded copy: read-only, and exactly what a reopen will give back.
+        self._remember(decode_segment(payload))
+        return True
+
+    def close(self) -> None:
+        if getattr(self, "_fd", None) is not None:  # also from __del__ after a failed __init__
+            os.close(self._fd)  # releases the flock
+            self._fd = None
+
+    def __enter__(self) -> SegmentStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        self.close()
+
+    # -- the log -------------------------------------------------------------------------
+    def _remember(self, seg: Segment) -> None:
+        self._segments[seg.segment_id] = seg
+        self._labelled += seg.n_labelled
+
+    def _load(self) -> int:
+        """Scan the log into memory; return the offset where the next record goes."""
+        size = os.fstat(self._fd).st_size
+        if size == 0:
+            return 0
+        pos, torn_at, skipped = 0, None, 0
+        with mmap.mmap(self._fd, size, access=mmap.ACCESS_READ) as mm:
+            while pos < size:
+                payload, why = _record_at(mm, pos, size)
+                if payload is not None:
+                    self._load_record(payload, pos)
+                    pos += HEADER.size + len(payload)
+                    continue
+                nxt = _next_record(mm, pos + 1, size)
+                if nxt is None:
+                    torn_at = pos
+                    log.warning("%s: torn tail at offset %d (%s): %d bytes cut", self.log_path, pos, why, size - pos)
+                    break
+                log.warning("%s: damaged record at offset %d (%s): skipped %d bytes to the next record", self.log_path, pos, why, nxt - pos)
+                skipped += nxt - pos
+                pos = nxt
+        if torn_at is not None:
+            os.ftruncate(self._fd, torn_at)
+            os.fsync(self._fd)
+            size = torn_at
+        log.info("%s: %d segments, %d labelled steps%s", self.log_path, len(self), self._labelled, f", {skipped} damaged bytes skipped" if skipped else "")
+        return size
+
+    def _load_record(self, payload: bytes, pos: int) -> None:
+        try:
+            seg = decode_segment(payload)
+        except ValueError as e:
+            raise DatasetError(f"{self.log_path}: record at offset {pos} passes its checksum but does not decode ({e}); was it written by an incompatible version?") from e
+        if seg.segment_id in self._segments:
+            log.warning("%s: segment %r stored twice (offset %d); keeping the first", self.log_path, seg.segment_id, pos)
+            return
+        self._remember(seg)
+
+
+def _record_at(mm: mmap.mmap, pos: int, size: int) -> tuple[bytes | None, str]:
+    """The payload of a whole, valid record at ``pos``, or None and why not."""
+    if size - pos < HEADER.size:
+        return None, f"{size - pos} bytes, shorter than a header"
+    magic, length, crc = HEADER.unpack_from(mm, pos)
+    if magic != MAGIC:
+        return None, "bad magic"
+    if length > MAX_RECORD_PAYLOAD:
+        return None, f"length {length} over the cap"
+    start = pos + HEADER.size
+    if start + length > size:
+        return None, f"length {length} runs past the end of the file"
+    payload = mm[start : start + length]
+    if zlib.crc32(payload) != crc:
+        return None, "checksum mismatch"
+    return payload, ""
+
+
+def _next_record(mm: mmap.mmap, start: int, size: int) -> int | None:
+    """The first offset at or after ``start`` where a valid record begins."""
+    while True:
+        pos = mm.find(MAGIC, start, size)
+        if pos < 0:
+            return None
+        if _record_at(mm, pos, size)[0] is not None:
+            return pos
+        start = pos + 1
+
+
+def _write_all(fd: int, data: bytes, offset: int) -> None:
+    view = memoryview(data)
+    while view:
+        n = os.pwrite(fd, view, offset)
+        view, offset = view[n:], offset + n
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# -- sampling ------------------------------------------------------------------------------
+
+
+class NothingToSample(ValueError):
+    """No step of the data set is eligible for the batch asked for."""
+
+
+class _Column:
+    """An int64 array that grows by appending, amortised O(1) per element."""
+
+    def __init__(self):
+        self._buf = np.empty(1024, dtype=np.int64)
+        self._n = 0
+
+    def extend(self, values) -> None:
+        values = np.asarray(values, dtype=np.int64)
+        need = self._n + values.size
+        if need > self._buf.size:
+            grown = np.empty(max(need, 2 * self._buf.size), dtype=np.int64)
+            grown[: self._n] = self._buf[: self._n]
+            self._buf = grown
+        self._buf[self._n : need] = values
+        self._n = need
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def values(self) -> np.ndarray:
+        return self._buf[: self._n]
+
+
+class Sampler:
+    """Uniform batches over the eligible (segment, t) of a growing set of segments.
+
+    For the branched policy a step t is eligible when it is labelled; for the sub-goal
+    policy with horizon k, when it is labelled and t + k is a step of the same
+    segment (a segment's look-ahead exists for this). The random frame r of the
+    triplet loss is any step of any segment, labelled or not. Batches are drawn with
+    replacement; all segments must share one observation shape [stack, H, W].
+    """
+
+    def __init__(self, segments: Iterable[Segment] = ()):
+        self._segments: list[Segment] = []
+        self._shape: tuple[int, int, int] | None = None
+        self._starts = _Column()  # first global step index of each segment, for r
+        self._n_steps = 0
+        self._eligible: dict[int, tuple[_Column, _Column]] = {}  # k -> (segment position, t)
+        for seg in segments:
+            self.add(seg)
+
+    @classmethod
+    def from_store(cls, store: SegmentStore) -> Sampler:
+        return cls(store.segments())
+
+    def __len__(self) -> int:
+        return len(self._segments)
+
+    def add(self, seg: Segment) -> None:
+        shape = (seg.stack, *seg.frames.shape[1:])
+        if self._shape is None:
+            self._shape = shape
+        elif shape != self._shape:
+            raise ValueError(f"segment {seg.segment_id!r} has observations {list(shape)}, the data set {list(self._shape)}")
+        position = len(self._segments)
+        self._segments.append(seg)
+        self._starts.extend([self._n_steps])
+        self._n_steps += len(seg)
+        for k, (pos, t) in self._eligible.items():
+            ts = _eligible_steps(seg, k)
+            pos.extend(np.full(ts.size, position))
+            t.extend(ts)
+
+    def n_eligible(self, k: int = 0) -> int:
+        """How many (segment, t) a batch with horizon k draws from (k = 0: the branched policy's)."""
+        return len(self._index(k)[1])
+
+    def sample_branched(self, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A batch for the branched policy.
+
+        frames_t uint8 [B, S, H, W], speed_t float32 [B], command_t int64 [B],
+        label_t float32 [B, 2]; segment, t int64 [B] say where each sample came from
+        (the segment's position in insertion order, and its step index in it).
+        """
+        return self._branched_at(*self._draw(batch, 0, rng))
+
+    def sample_subgoal(self, batch: int, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """`sample_branched`'s arrays for t with t + k in the segment, plus o_{t+k} and a random o_r.
+
+        Adds frames_tk, speed_tk (step t + k of the same segment), frames_r, speed_r
+        (a step drawn uniformly from all steps of all segments) and r_segment, r_t.
+        """
+        if not _is_int(k) or k < 1:
+            raise ValueError(f"sub-goal horizon k must be an integer >= 1, got {k!r}")
+        pos, t = self._draw(batch, k, rng)
+        out = self._branched_at(pos, t)
+        out.update(self._gather(pos, t + k, "tk"))
+        g = rng.integers(0, self._n_steps, size=batch)
+        starts = self._starts.values
+        r_pos = np.searchsorted(starts, g, side="right") - 1
+        r_t = g - starts[r_pos]
+        out.update(self._gather(r_pos, r_t, "r"))
+        out["r_segment"], out["r_t"] = r_pos, r_t
+        return out
+
+    def _branched_at(self, pos: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+        out = self._gather(pos, t, "t")
+        out["command_t"] = np.array([self._segments[p].command[i] for p, i in zip(pos, t)], dtype=np.int64)
+        out["label_t"] = np.stack([self._segments[p].label[i] for p, i in zip(pos, t)]).astype(np.float32)
+        out["segment"], out["t"] = np.asarray(pos, dtype=np.int64), np.asarray(t, dtype=np.int64)
+        return out
+
+    def _index(self, k: int) -> tuple[_Column, _Column]:
+        if k not in self._eligible:
+            pos, t = _Column(), _Column()
+            for position, seg in enumerate(self._segments):
+                ts = _eligible_steps(seg, k)
+                pos.extend(np.full(ts.size, position))
+                t.extend(ts)
+            self._eligible[k] = (pos, t)
+        return self._eligible[k]
+
+    def _draw(self, batch: int, k: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        if not _is_int(batch) or batch < 1:
+            raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
+        pos, t = self._index(k)
+        if len(t) == 0:
+            need = "labelled steps" if k == 0 else f"labelled steps t with t + {k} inside their segment"
+            raise NothingToSample(f"no {need} among {len(self._segments)} segments ({self._n_steps} steps)")
+        j = rng.integers(0, len(t), size=batch)
+        return pos.values[j], t.values[j]
+
+    def _gather(self, pos: np.ndarray, t: np.ndarray, suffix: str) -> dict[str, np.ndarray]:
+        s, h, w = self._shape
+        frames = np.empty((len(pos), s, h, w), dtype=np.uint8)
+        speed = np.empty(len(pos), dtype=np.float32)
+        for b, (p, i) in enumerate(zip(pos, t)):
+            seg = self._segments[p]
+            frames[b] = seg.observation(i)
+            speed[b] = seg.speed[i]
+        return {f"frames_{suffix}": frames, f"speed_{suffix}": speed}
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _eligible_steps(seg: Segment, k: int) -> np.ndarray:
+    """Labelled t of ``seg`` with t + k still a step of it."""
+    return np.flatnonzero(seg.labelled[: max(len(seg) - k, 0)])

@@ -1,0 +1,252 @@
+"""The learner's data set (durability, dedup, recovery from torn and damaged records) and its sampler."""
+
+import logging
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from common.codec import CodecError, encode_segment
+from common.segment import Segment
+from services.learner.dataset import HEADER, LOG_NAME, MAGIC, DatasetError, NothingToSample, Sampler, SegmentStore
+
+STACK, H, W = 3, 6, 5
+
+
+def make_segment(i: int, n: int = 10, labelled=None, seed=None) -> Segment:
+    """Segment i of actor "car-<i % 3>"; frames random, so any frame mix-up shows."""
+    rng = np.random.default_rng(i if seed is None else seed)
+    if labelled is None:
+        labelled = rng.random(n) < 0.5
+        labelled[0] = True
+    labelled = np.asarray(labelled, dtype=bool)
+    n = len(labelled)
+    episode, first = i // 7, 50 * i
+    return Segment(
+        segment_id=f"car-{i % 3}/{episode}/{first}",
+        actor_id=f"car-{i % 3}",
+        episode=episode,
+        mode="lbb",
+        stack=STACK,
+        steps=np.arange(first, first + n, dtype=np.int64),
+        frames=rng.integers(0, 256, (STACK - 1 + n, H, W), dtype=np.uint8),
+        speed=rng.uniform(0, 30, n).astype(np.float32),
+        command=rng.integers(0, 3, n).astype(np.int8),
+        action=np.stack([rng.uniform(-1, 1, n), rng.integers(0, 2, n)], axis=1).astype(np.float32),
+        label=np.stack([rng.uniform(-1, 1, n), rng.integers(0, 2, n)], axis=1).astype(np.float32),
+        labelled=labelled,
+        backtracked=labelled & (rng.random(n) < 0.3),
+        driver=rng.integers(0, 2, n).astype(np.uint8),
+        policy_version=np.full(n, i, dtype=np.int64),
+        sim_time=np.arange(n) * 0.25,
+        distance=np.arange(n) * 2.0,
+    )
+
+
+def record_offsets(path) -> list[int]:
+    """Where each record of an undamaged log starts (and where the file ends)."""
+    data, out, pos = path.read_bytes(), [], 0
+    while pos < len(data):
+        out.append(pos)
+        _, length, _ = HEADER.unpack_from(data, pos)
+        pos += HEADER.size + length
+    return out + [pos]
+
+
+def fill(path, n: int) -> list[Segment]:
+    segs = [make_segment(i) for i in range(n)]
+    with SegmentStore(path) as store:
+        assert all(store.add(s) for s in segs)
+    return segs
+
+
+# -- the store --------------------------------------------------------------------------
+
+
+def test_fifty_segments_survive_a_reopen(tmp_path):
+    segs = fill(tmp_path / "ds", 50)
+    with SegmentStore(tmp_path / "ds") as store:
+        assert len(store) == 50
+        assert store.ids() == [s.segment_id for s in segs]
+        assert all(store.get(s.segment_id).equals(s) for s in segs)
+        assert [s.segment_id for s in store.segments()] == store.ids()
+        assert store.n_labelled() == sum(s.n_labelled for s in segs)
+        assert store.n_steps() == 500
+    assert (tmp_path / "ds" / LOG_NAME).stat().st_size == sum(HEADER.size + len(encode_segment(s)) for s in segs)
+
+
+def test_duplicates_are_refused_and_not_written(tmp_path, caplog):
+    seg = make_segment(0)
+    with SegmentStore(tmp_path) as store:
+        assert store.add(seg) is True
+        size = (tmp_path / LOG_NAME).stat().st_size
+        with caplog.at_level(logging.WARNING):
+            assert store.add(seg) is False
+            assert caplog.text == ""
+            assert store.add(make_segment(0, seed=99)) is False  # the id decides, not the content
+            assert "re-sent with different content" in caplog.text
+        assert (tmp_path / LOG_NAME).stat().st_size == size and len(store) == 1
+    with SegmentStore(tmp_path) as store:
+        assert store.add(seg) is False and len(store) == 1
+
+
+def test_invalid_segment_is_refused_and_nothing_written(tmp_path):
+    bad = make_segment(0)
+    bad.speed[2] = np.inf
+    with SegmentStore(tmp_path) as store:
+        with pytest.raises(CodecError, match="speed has non-finite"):
+            store.add(bad)
+        assert len(store) == 0 and (tmp_path / LOG_NAME).stat().st_size == 0
+
+
+@pytest.mark.parametrize("cut", ["mid_payload", "mid_header", "zeros_appended"])
+def test_torn_tail_is_cut_and_later_appends_survive(tmp_path, caplog, cut):
+    segs = fill(tmp_path, 5)
+    log_path = tmp_path / LOG_NAME
+    offsets = record_offsets(log_path)
+    data = log_path.read_bytes()
+    if cut == "mid_payload":
+        torn, keep = data[: offsets[4] + HEADER.size + 40], 4
+    elif cut == "mid_header":
+        torn, keep = data[: offsets[4] + 7], 4
+    else:  # some file systems leave zeros where a crash cut a write short
+        torn, keep = data + bytes(300), 5
+    log_path.write_bytes(torn)
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs[:keep]]
+        assert log_path.stat().st_size == offsets[keep]
+        assert "torn tail" in caplog.text
+        new = make_segment(77)
+        assert store.add(new)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs[:keep]] + [new.segment_id]
+        assert store.get(new.segment_id).equals(new)
+        assert caplog.text == ""
+
+
+@pytest.mark.parametrize("where", ["crc", "payload", "length", "magic"])
+def test_damaged_middle_record_is_skipped_and_the_rest_kept(tmp_path, caplog, where):
+    segs = fill(tmp_path, 5)
+    log_path = tmp_path / LOG_NAME
+    offsets = record_offsets(log_path)
+    data = bytearray(log_path.read_bytes())
+    at = offsets[2]
+    if where == "crc":
+        data[at + 12] ^= 0xFF
+    elif where == "payload":
+        data[at + HEADER.size + 100] ^= 0x01
+    elif where == "length":
+        struct.pack_into("<Q", data, at + 4, 10**6)  # runs past the end
+    else:
+        data[at : at + 4] = b"XXXX"
+    log_path.write_bytes(bytes(data))
+    expect = [s.segment_id for i, s in enumerate(segs) if i != 2]
+    for _ in range(2):  # the damage stays in place, and is reported again on each open
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+            assert store.ids()[:4] == expect
+            assert all(store.get(i).equals(s) for i, s in zip(expect, [s for j, s in enumerate(segs) if j != 2]))
+            assert f"damaged record at offset {at}" in caplog.text
+            assert log_path.stat().st_size == len(data) + (0 if len(store) == 4 else HEADER.size + len(encode_segment(segs[2])))
+            if len(store) == 4:
+                assert store.add(segs[2])  # re-sent by its actor: stored at the end
+    with SegmentStore(tmp_path) as store:
+        assert sorted(store.ids()) == sorted(s.segment_id for s in segs)
+
+
+def test_checksummed_record_that_does_not_decode_stops_the_open(tmp_path):
+    fill(tmp_path, 2)
+    payload = b"\x81\xa1v\x63"  # {"v": 99}: valid msgpack, valid crc, not a segment
+    with open(tmp_path / LOG_NAME, "ab") as f:
+        f.write(HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload)
+    with pytest.raises(DatasetError, match="passes its checksum but does not decode"):
+        SegmentStore(tmp_path)
+
+
+def test_one_writer_at_a_time(tmp_path):
+    with SegmentStore(tmp_path):
+        with pytest.raises(DatasetError, match="open for writing elsewhere"):
+            SegmentStore(tmp_path)
+    SegmentStore(tmp_path).close()
+
+
+# -- the sampler ------------------------------------------------------------------------
+
+
+def test_branched_batches_are_labelled_steps_with_their_labels():
+    segs = [make_segment(i, n=12) for i in range(6)]
+    sampler = Sampler(segs)
+    eligible = {(p, t) for p, s in enumerate(segs) for t in np.flatnonzero(s.labelled)}
+    assert sampler.n_eligible() == len(eligible)
+    b = sampler.sample_branched(4000, np.random.default_rng(0))
+    assert b["frames_t"].shape == (4000, STACK, H, W) and b["frames_t"].dtype == np.uint8
+    assert b["label_t"].shape == (4000, 2) and b["label_t"].dtype == np.float32
+    assert b["speed_t"].dtype == np.float32 and b["command_t"].dtype == np.int64
+    drawn = set(zip(b["segment"].tolist(), b["t"].tolist()))
+    assert drawn == eligible  # only labelled steps, and (with 4000 draws) all of them
+    for j in range(0, 4000, 37):
+        s, t = segs[b["segment"][j]], b["t"][j]
+        np.testing.assert_array_equal(b["frames_t"][j], s.observation(t))
+        assert b["label_t"][j].tolist() == s.label[t].tolist()
+        assert b["speed_t"][j] == s.speed[t] and b["command_t"][j] == s.command[t]
+
+
+def test_draws_are_uniform_over_eligible_steps():
+    # One segment with 1 labelled step and one with 9: per step, not per segment.
+    segs = [make_segment(0, labelled=[True] + [False] * 9), make_segment(1, labelled=[True] * 9 + [False])]
+    b = Sampler(segs).sample_branched(20_000, np.random.default_rng(1))
+    counts = np.bincount(b["segment"] * 10 + b["t"], minlength=20)
+    eligible = counts[[0] + list(range(10, 19))]
+    assert counts.sum() == eligible.sum()
+    assert np.all(np.abs(eligible - 2000) < 200)  # ~4.5 sigma
+
+
+def test_subgoal_batches_keep_t_plus_k_inside_the_segment():
+    k = 3
+    segs = [make_segment(i, n=10) for i in range(5)]
+    segs.append(make_segment(5, labelled=[False] * 8 + [True, True]))  # eligible for branched only
+    sampler = Sampler(segs)
+    b = sampler.sample_subgoal(3000, k, np.random.default_rng(2))
+    eligible = {(p, t) for p, s in enumerate(segs) for t in np.flatnonzero(s.labelled) if t + k < len(s)}
+    assert set(zip(b["segment"].tolist(), b["t"].tolist())) == eligible
+    assert sampler.n_eligible(k) == len(eligible) < sampler.n_eligible()
+    for j in range(0, 3000, 29):
+        s, t = segs[b["segment"][j]], b["t"][j]
+        assert t + k < len(s)
+        np.testing.assert_array_equal(b["frames_t"][j], s.observation(t))
+        np.testing.assert_array_equal(b["frames_tk"][j], s.observation(t + k))
+        assert b["speed_tk"][j] == s.speed[t + k] and b["label_t"][j].tolist() == s.label[t].tolist()
+        r = segs[b["r_segment"][j]]
+        np.testing.assert_array_equal(b["frames_r"][j], r.observation(b["r_t"][j]))
+        assert b["speed_r"][j] == r.speed[b["r_t"][j]]
+    # r ranges over every step of the data set, labelled or not.
+    assert len(set(zip(b["r_segment"].tolist(), b["r_t"].tolist()))) == sum(len(s) for s in segs)
+
+
+def test_sampler_grows_incrementally_and_says_when_nothing_is_eligible(tmp_path):
+    rng = np.random.default_rng(3)
+    sampler = Sampler()
+    with pytest.raises(NothingToSample, match="no labelled steps among 0 segments"):
+        sampler.sample_branched(8, rng)
+    sampler.add(make_segment(0, labelled=[False] * 8 + [True, True]))
+    assert sampler.sample_branched(8, rng)["t"].tolist() != []
+    with pytest.raises(NothingToSample, match=r"t \+ 5 inside their segment"):
+        sampler.sample_subgoal(8, 5, rng)
+    sampler.add(make_segment(1, labelled=[True] + [False] * 9))
+    assert sampler.n_eligible(5) == 1 and sampler.n_eligible() == 3
+    b = sampler.sample_subgoal(8, 5, rng)
+    assert b["segment"].tolist() == [1] * 8 and b["t"].tolist() == [0] * 8
+    sampler.add(make_segment(2, labelled=[True] * 10))  # cached index for k = 5 grows too
+    assert sampler.n_eligible(5) == 1 + 5 and sampler.n_eligible() == 13
+    with pytest.raises(ValueError, match="observations"):
+        bad = make_segment(3)
+        sampler.add(Segment(**{**bad.__dict__, "stack": 2, "frames": bad.frames[1:]}))
+    with pytest.raises(ValueError, match="horizon"):
+        sampler.sample_subgoal(8, 0, rng)
+
+    segs = fill(tmp_path, 4)
+    with SegmentStore(tmp_path) as store:
+        from_store = Sampler.from_store(store)
+    assert len(from_store) == 4 and from_store.n_eligible() == sum(s.n_labelled for s in segs)

@@ -1,0 +1,105 @@
+"""The driving world over real highway-env episodes."""
+
+import numpy as np
+import pytest
+
+from common.driving import COMMAND_FOLLOW, ActionError
+from services.actor.highway import DrivingEnv, WorldSettings
+from services.overseer.expert import Expert
+
+
+@pytest.fixture(scope="module")
+def racetrack():
+    env = DrivingEnv(WorldSettings(scenario="racetrack", seed=1))
+    yield env
+    env.close()
+
+
+def test_observation_is_camera_speed_and_command_only(racetrack):
+    obs, info = racetrack.reset()
+    assert set(obs) == {"frames", "speed", "command"}
+    assert obs["frames"].shape == (4, 84, 84) and obs["frames"].dtype == np.uint8
+    assert obs["frames"].std() > 5  # a real picture, not a blank
+    assert obs["speed"] == pytest.approx(10.0) and obs["command"] == COMMAND_FOLLOW
+    assert info["features"].step == 0 and info["features"].on_road
+
+
+def test_frame_stack_shifts_by_one_frame_per_step(racetrack):
+    obs, _ = racetrack.reset()
+    assert all(np.array_equal(obs["frames"][0], obs["frames"][i]) for i in range(4))  # padded with the first frame
+    for _ in range(5):
+        nxt, *_ = racetrack.step(np.array([0.1, 0.0]))
+        np.testing.assert_array_equal(nxt["frames"][:-1], obs["frames"][1:])
+        obs = nxt
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [1.5, 0.0], [0.0, 0.5], [0.0, -1.0], [0.1], [[0.0, 0.0]]])
+def test_illegal_actions_are_refused_before_the_simulator(racetrack, bad):
+    racetrack.reset()
+    before = racetrack.ego_position
+    with pytest.raises(ActionError):
+        racetrack.step(bad)
+    assert racetrack.ego_position == before
+
+
+def test_speed_controller_holds_target_and_brake_stops_without_reversing(racetrack):
+    racetrack.reset()
+    expert = Expert()
+    obs, _, _, _, info = racetrack.step(np.zeros(2, np.float32))
+    for _ in range(20):
+        a = expert.act(info["features"])
+        obs, _, _, _, info = racetrack.step(np.array([a[0], 1.0]))
+    assert info["features"].speed == pytest.approx(0.0, abs=1e-6)
+    stopped_at = info["features"].distance
+    for _ in range(5):
+        obs, _, _, _, info = racetrack.step(np.array([0.0, 1.0]))
+    assert info["features"].speed >= -1e-9 and info["features"].distance == pytest.approx(stopped_at, abs=1e-6)
+    for _ in range(40):
+        obs, _, _, _, info = racetrack.step(np.array([expert.act(info["features"])[0], 0.0]))
+    assert info["features"].speed == pytest.approx(10.0, abs=0.2)
+
+
+def test_leaving_the_road_ends_the_episode_with_its_reason(racetrack):
+    racetrack.reset()
+    for _ in range(100):
+        _, _, terminated, truncated, info = racetrack.step(np.array([1.0, 0.0]))
+        if terminated:
+            break
+    assert terminated and not truncated and info["end_reason"] == "departure"
+    assert not info["features"].on_road
+
+
+def test_same_seed_same_frames():
+    a, b = (DrivingEnv(WorldSettings(scenario="highway", seed=4)) for _ in range(2))
+    oa, _ = a.reset()
+    ob, _ = b.reset()
+    for _ in range(10):
+        oa, *_ = a.step(np.array([0.05, 0.0]))
+        ob, *_ = b.step(np.array([0.05, 0.0]))
+    np.testing.assert_array_equal(oa["frames"], ob["frames"])
+    a.close(), b.close()
+
+
+def test_highway_planner_issues_both_lane_changes_and_the_corridor_covers_them():
+    env = DrivingEnv(WorldSettings(scenario="highway", seed=3, episode_seconds=200))
+    expert = Expert()
+    _, info = env.reset()
+    seen = {0: 0, 1: 0, 2: 0}
+    for _ in range(600):
+        f = info["features"]
+        if f.command == 1:  # changing left: the lane being left lies to the right
+            assert f.corridor_hi == pytest.approx(f.corridor_lo + 2 * f.lane_width)
+        _, _, terminated, truncated, info = env.step(expert.act(f))
+        seen[info["features"].command] += 1
+        if terminated or truncated:
+            break
+    env.close()
+    assert all(n > 0 for n in seen.values()), seen
+
+
+def test_unknown_scenario_and_dummy_video_driver_are_clear_errors(monkeypatch):
+    with pytest.raises(ValueError, match="unknown scenario"):
+        WorldSettings(scenario="moon").resolved()
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    with pytest.raises(RuntimeError, match="all zeros"):
+        DrivingEnv(WorldSettings())
