@@ -312,13 +312,19 @@ def act(model: nn.Module, frames: np.ndarray, speed: float, command: int) -> np.
     return validate_action([steer_value, brake_value])
 
 
+def _replicate_pad(x: torch.Tensor, pad: int, dim: int) -> torch.Tensor:
+    first, last = x.narrow(dim, 0, 1), x.narrow(dim, x.shape[dim] - 1, 1)
+    sizes = list(x.shape)
+    sizes[dim] = pad
+    return torch.cat([first.expand(sizes), x, last.expand(sizes)], dim=dim)
+
+
 def random_shift(frames: torch.Tensor, pad: int = 4, generator: torch.Generator | None = None) -> torch.Tensor:
     """Random-shift augmentation: replicate-pad each frame by ``pad`` pixels, crop back at a random offset.
 
     Shifts are drawn per sample and shared by all S frames of that sample, so the
-    motion between stacked frames is unchanged. Works on any dtype ([B, S, H, W]) and
-    returns the same dtype: replicate padding followed by a crop is the same as
-    clamping the source indices, so nothing is padded or converted.
+    motion between stacked frames is unchanged. Works on any dtype ([B, S, H, W], on
+    any device) and returns the same dtype. ``generator`` must live on the CPU.
     """
     if pad < 0:
         raise ValueError(f"pad must be >= 0, got {pad}")
@@ -326,12 +332,12 @@ def random_shift(frames: torch.Tensor, pad: int = 4, generator: torch.Generator 
         raise ValueError(f"frames must be [B, S, H, W], got {list(frames.shape)}")
     if pad == 0:
         return frames
-    b, s, h, w = frames.shape
-    device = frames.device
-    draw_device = generator.device if generator is not None else torch.device("cpu")
-    shift = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator, device=draw_device).to(device) - pad
-    rows = (torch.arange(h, device=device) + shift[:, :1]).clamp_(0, h - 1)  # [B, H]
-    cols = (torch.arange(w, device=device) + shift[:, 1:]).clamp_(0, w - 1)  # [B, W]
-    batch = torch.arange(b, device=device).reshape(b, 1, 1, 1)
-    stack = torch.arange(s, device=device).reshape(1, s, 1, 1)
-    return frames[batch, stack, rows[:, None, :, None], cols[:, None, None, :]]
+    b, _, h, w = frames.shape
+    shifts = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).tolist()
+    # Replicate padding by concatenating repeated edges: torch.cat works for every
+    # dtype on every device, which F.pad's replicate mode does not promise, and it
+    # is much faster than index_select on uint8.
+    padded = _replicate_pad(_replicate_pad(frames, pad, dim=2), pad, dim=3)
+    # The crops are views, so the only other copy is the stack; a gather with
+    # per-pixel index tensors was ~10x slower on the CPU.
+    return torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(shifts)])

@@ -10,7 +10,7 @@ import typer
 
 def rollout_command(
     scenario: Annotated[str, typer.Option(help="highway or racetrack.")] = "racetrack",
-    policy: Annotated[str, typer.Option(help="Scripted poor driver: random (wandering steering) or zero (no steering, no braking).")] = "random",
+    policy: Annotated[str, typer.Option(help="Scripted poor driver: zero (no steering, no braking) or random (wandering steering).")] = "zero",
     minutes: Annotated[float, typer.Option(help="Simulated minutes to drive per delay.")] = 3.0,
     delay: Annotated[list[float], typer.Option(help="Overseer reaction delay, s; repeat for a sweep.")] = [0.0, 0.5, 1.5],  # noqa: B006
     jitter: Annotated[float, typer.Option(help="Lognormal spread of the delay (0 = constant).")] = 0.0,

@@ -24,8 +24,8 @@ class RolloutSettings:
     world: WorldSettings = field(default_factory=WorldSettings)
     overseer: OverseerSettings = field(default_factory=OverseerSettings)
     backtrack: BacktrackSettings = field(default_factory=BacktrackSettings)
-    policy: str = "random"
-    """Scripted driver: random (wandering steering) or zero (never steers or brakes)."""
+    policy: str = "zero"
+    """Scripted driver: zero (never steers or brakes) or random (wandering steering)."""
     minutes: float = 3.0
     """Simulated minutes to drive."""
 

@@ -43,7 +43,7 @@ class DelaySettings:
     """The reaction delay k* between the danger judgement and the takeover."""
 
     seconds: float = 0.5
-    """Median reaction delay, s (rounded to whole steps)."""
+    """Median reaction delay, s (rounded to the nearest whole step, halves up)."""
     jitter: float = 0.0
     """Spread of a lognormal delay (sigma of log-delay); 0 gives a constant delay."""
     steps: int | None = None
@@ -54,7 +54,8 @@ class DelaySettings:
         if median < 0:
             raise ValueError("reaction delay must be >= 0")
         delay = median * math.exp(self.jitter * rng.standard_normal()) if self.jitter > 0 else median
-        return int(round(delay / dt))
+        # Half a step rounds up: a 0.5 s delay at 5 Hz is 3 steps, never early.
+        return int(math.floor(delay / dt + 0.5 + 1e-9))
 
 
 @dataclass
@@ -138,8 +139,9 @@ class Overseer:
             raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
         w.last_step = f.step
         danger = judge_danger(f, self.settings.danger, self.dt) is not None
+        # Safe enough to hand back: no danger, and no vehicle right alongside.
+        safe = not danger and min(f.clear_left, f.clear_right) >= self.settings.handback_clearance_m
         if w.takeover:
-            safe = not danger and min(f.clear_left, f.clear_right) >= self.settings.handback_clearance_m
             w.safe_steps = w.safe_steps + 1 if safe else 0
             if w.safe_steps >= self._hold_steps:
                 w.takeover = False
@@ -147,7 +149,8 @@ class Overseer:
             if danger and w.start_at is None:
                 w.start_at = f.step + self.settings.delay.sample_steps(w.rng, self.dt)
             if w.start_at is not None and f.step >= w.start_at:
-                w.takeover, w.start_at, w.safe_steps = True, None, 0
+                # The step the takeover starts on counts towards the hold if it is safe.
+                w.takeover, w.start_at, w.safe_steps = True, None, int(safe)
         action = self.expert.act(f) if w.takeover else None
         return Verdict(episode=episode, step=f.step, takeover=w.takeover, danger=danger, action=action)
 

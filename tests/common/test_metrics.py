@@ -1,0 +1,35 @@
+"""The one definition of time and distance without intervention, on hand-counted steps."""
+
+import pytest
+
+from common.driving import DRIVER_EXPERT as E, DRIVER_POLICY as P
+from common.metrics import MetricsTracker, RolloutMetrics
+
+
+def test_hand_counted_rollout():
+    t = MetricsTracker()
+    # episode 0: P P E E P P P E P  (2 takeovers), 2 m per step, 0.2 s
+    for d in [P, P, E, E, P, P, P, E, P]:
+        t.observe(d, 2.0, 0.2)
+    t.end_episode("departure")
+    # episode 1 starts with the expert: a takeover of its own
+    for d in [E, P, P]:
+        t.observe(d, 1.0, 0.2)
+    t.end_episode("time_limit")
+    m = t.result()
+    assert (m.steps, m.takeovers, m.takeover_steps, m.episodes, m.departures, m.crashes) == (12, 3, 4, 2, 1, 0)
+    assert m.autonomous_distance == pytest.approx(6 * 2.0 + 2 * 1.0)
+    assert m.distance_without_intervention == pytest.approx(14.0 / 4)
+    assert m.time_without_intervention == pytest.approx(8 * 0.2 / 4)
+    assert m.to_dict()["distance_without_intervention"] == pytest.approx(3.5)
+
+
+def test_no_takeover_scores_the_whole_autonomous_distance_and_merge_adds():
+    t = MetricsTracker()
+    for _ in range(5):
+        t.observe(P, 3.0, 0.25)
+    m = t.result()
+    assert m.distance_without_intervention == 15.0 and m.time_without_intervention == 1.25
+    both = m.merged(RolloutMetrics(steps=1, takeovers=1, autonomous_distance=5.0, kept={"lbb": 3}))
+    assert both.steps == 6 and both.takeovers == 1 and both.distance_without_intervention == pytest.approx(10.0)
+    assert both.kept == {"lbb": 3}
