@@ -294,7 +294,7 @@ def act(model: nn.Module, frames: np.ndarray, speed: float, command: int) -> np.
     sigmoid(logit) ≥ 0.5, i.e. logit ≥ 0.
     """
     n = model.settings.n_commands
-    if not isinstance(command, (int, np.integer)) or not 0 <= int(command) < n:
+    if not isinstance(command, (int, np.integer)) or isinstance(command, bool) or not 0 <= int(command) < n:
         raise ValueError(f"command must be an int in [0, {n}), got {command!r}")
     device = next(model.parameters()).device
     x = torch.from_numpy(np.ascontiguousarray(frames)).unsqueeze(0).to(device)

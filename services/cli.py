@@ -6,6 +6,7 @@ from __future__ import annotations
 import typer
 
 from services.actor.cli import rollout_command
+from services.learner.cli import experiment_command
 
 app = typer.Typer(
     help="Safe robot learning from delayed interventions (LfI with backtracking and hierarchical sub-goal policies).",
@@ -13,6 +14,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.command("rollout")(rollout_command)
+app.command("experiment")(experiment_command)
 
 
 @app.callback()

@@ -24,6 +24,7 @@ import numpy as np
 from common.driving import DRIVER_EXPERT, DRIVER_POLICY, Features, Verdict, validate_action
 from common.metrics import MetricsTracker, RolloutMetrics
 from services.actor.backtracker import Backtracker, Step
+from services.actor.noise import SteeringNoise
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,7 @@ class Actor:
         adders: Sequence[Backtracker] = (),
         on_step: Callable[[dict], None] | None = None,
         between_steps: Callable[[], None] | None = None,
+        demonstration_noise: SteeringNoise | None = None,
     ):
         self.actor_id = actor_id
         self.env = env
@@ -81,6 +83,8 @@ class Actor:
         """Called after every step with what happened (telemetry for the monitor)."""
         self.between_steps = between_steps
         """Called between steps: where new weights are swapped in, never inside a step."""
+        self.demonstration_noise = demonstration_noise
+        """Perturbs the expert's steering while it drives (labels keep the clean action)."""
         self.metrics = MetricsTracker()
 
     def run(self, seconds: float) -> RolloutMetrics:
@@ -104,8 +108,11 @@ class Actor:
             self.overseer.send(episode, features)
             policy_action = validate_action(self.policy.act(obs))
             verdict = self.overseer.receive(episode, features.step)
+            expert_action = None
             if verdict.takeover:
                 action, driver = validate_action(verdict.action), DRIVER_EXPERT
+                if self.demonstration_noise is not None:
+                    expert_action, action = action, validate_action(self.demonstration_noise.apply(action))
             else:
                 action, driver = policy_action, DRIVER_POLICY
             step = Step(
@@ -118,6 +125,7 @@ class Actor:
                 policy_version=int(self.policy.version),
                 sim_time=features.sim_time,
                 distance=features.distance,
+                expert_action=expert_action,
             )
             for adder in self.adders:
                 adder.add(step)

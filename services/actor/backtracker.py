@@ -81,6 +81,14 @@ class Step:
     policy_version: int
     sim_time: float
     distance: float
+    expert_action: np.ndarray | None = None
+    """What the expert meant when it drove, if not exactly `action`: a demonstration with
+    injected steering noise executes the noisy action but is labelled with the clean one."""
+
+    @property
+    def target(self) -> np.ndarray:
+        """The label of this step when kept as is: the expert's intent, else what was executed."""
+        return self.action if self.expert_action is None else self.expert_action
 
 
 def backtrack(a_star: np.ndarray, a_anchor: np.ndarray, j: int, m: int) -> np.ndarray:
@@ -164,7 +172,7 @@ class Backtracker:
     def _add_demo(self, step: Step) -> None:
         if self._open is None:
             self._open = _Cut(start=step.step)
-        self._open.labels[step.step] = (step.action, False)
+        self._open.labels[step.step] = (step.target, False)
         if len(self._open.labels) >= self.settings.demo_segment_steps:
             self._waiting.append(self._open)
             self._open = None
@@ -178,8 +186,8 @@ class Backtracker:
             first = max(t - self.settings.m, floor + 1, min(self._buffer)) if self.settings.mode == "lbb" else t
             if cut is None:
                 cut = self._open = _Cut(start=first)
-            self._relabel_before(cut, first, t, step.action)
-        cut.labels[t] = (step.action, False)
+            self._relabel_before(cut, first, t, step.target)
+        cut.labels[t] = (step.target, False)
         cut.last_expert = t
         cut.post_left = self.settings.post if self.settings.mode == "lbb" else 0
 

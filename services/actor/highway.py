@@ -150,6 +150,7 @@ class DrivingEnv(gym.Env):
         self._env = gym.make(_PER_SCENARIO[s.scenario][0], config=self._highway_config())
         self._frames: deque[np.ndarray] = deque(maxlen=s.frame_stack)
         self._episode = -1
+        self._episode_seed = -1
         self._rng = np.random.default_rng(s.seed)
         self._route = _Route(target_lane=0)
         self._time = 0.0
@@ -161,6 +162,7 @@ class DrivingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._episode += 1
         seed = self.settings.seed + self._episode if seed is None else seed
+        self._episode_seed = seed
         super().reset(seed=seed)
         self._rng = np.random.default_rng(seed)
         frame, _ = self._env.reset(seed=seed)
@@ -208,7 +210,11 @@ class DrivingEnv(gym.Env):
     # -- what the world exposes --------------------------------------------------------
     @property
     def episode(self) -> int:
-        return self._episode
+        """The current episode's id: the seed it was reset with.
+
+        Seeds identify episodes across restarts and iterations (segment ids are built
+        from them), so give each actor and each iteration its own range of seeds."""
+        return self._episode_seed
 
     @property
     def ego_position(self) -> tuple[float, float]:

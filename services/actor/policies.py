@@ -43,3 +43,32 @@ def scripted_policy(name: str, seed: int = 0):
     if name not in SCRIPTED:
         raise ValueError(f"unknown scripted policy {name!r}; choose one of {sorted(SCRIPTED)}")
     return RandomPolicy(seed) if name == "random" else SCRIPTED[name]()
+
+
+class LearnedPolicy:
+    """A trained network driving: weights arrive as named tensors and are swapped in whole.
+
+    `update(payload)` validates the whole payload against the model before it touches a
+    single parameter (`common.weights.load_named_tensors`), so a bad set of weights is
+    refused and the car keeps driving with the version it had.
+    """
+
+    def __init__(self, model_settings, payload: dict | None = None):
+        from common.models import build_model
+
+        self.model = build_model(model_settings)
+        self.model.eval()
+        self.version = -1
+        if payload is not None:
+            self.update(payload)
+
+    def update(self, payload: dict) -> int:
+        from common.weights import load_named_tensors
+
+        self.version = load_named_tensors(self.model, payload)
+        return self.version
+
+    def act(self, observation: dict) -> np.ndarray:
+        from common.models import act
+
+        return act(self.model, observation["frames"], float(observation["speed"]), int(observation["command"]))

@@ -72,6 +72,8 @@ class OverseerSettings:
     policy_hz: float = 5.0
     """Step rate of the vehicles watched (converts seconds to steps)."""
     seed: int = 0
+    demonstrate: bool = False
+    """The expert drives every step (the behaviour-cloning demonstrations of iteration 0)."""
 
 
 def judge_danger(f: Features, s: DangerSettings, dt: float) -> str | None:
@@ -151,8 +153,9 @@ class Overseer:
             if w.start_at is not None and f.step >= w.start_at:
                 # The step the takeover starts on counts towards the hold if it is safe.
                 w.takeover, w.start_at, w.safe_steps = True, None, int(safe)
-        action = self.expert.act(f) if w.takeover else None
-        return Verdict(episode=episode, step=f.step, takeover=w.takeover, danger=danger, action=action)
+        takeover = w.takeover or self.settings.demonstrate
+        action = self.expert.act(f) if takeover else None
+        return Verdict(episode=episode, step=f.step, takeover=takeover, danger=danger, action=action)
 
     def forget(self, vehicle_id: str) -> None:
         """Drop a vehicle that has gone (its state would otherwise linger)."""

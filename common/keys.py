@@ -1,0 +1,116 @@
+"""The Zenoh key space of a run (DESIGN.md §3), as functions, so no service spells a key by hand.
+
+Every key lives under ``lfi/<run>``, role before id, the most variable chunk last.
+A service builds the keys it publishes or declares on with the functions below
+(``actor_state(run, "car-0")``) and subscribes to whole families with the wildcard
+helpers (``all_actor_states(run)``). Run names, roles and ids become single key
+chunks, so every function checks them with `validate_name` and raises `KeyNameError`
+for a name that would change the key's shape (a ``/``), widen a subscription (``*``,
+``$``), open a selector (``?``, ``#``) or not survive a log line (whitespace)::
+
+    session.put(keys.actor_state(run, actor_id), encode_state(...))
+    sub = session.declare_subscriber(keys.all_actor_states(run), FifoChannel(256))
+    role, ident = keys.parse_alive(run, str(sample.key_expr))
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "lfi"
+MAX_NAME_CHARS = 128
+ROLES = ("actor", "overseer", "learner", "monitor", "router")
+"""Roles the services use; `metrics` and `alive` accept any valid name, these are the usual ones."""
+
+# The codec's id rule (common/codec.py) plus a leading "@": in Zenoh 1.x a chunk that
+# starts with "@" is verbatim and is matched by no wildcard, so an actor called "@x"
+# would silently drop out of every `all_*` subscription.
+_NAME_RE = re.compile(r"[^/*$?#@\s\x00-\x1f\x7f][^/*$?#\s\x00-\x1f\x7f]{0,%d}" % (MAX_NAME_CHARS - 1))
+
+
+class KeyNameError(ValueError):
+    """A run name, role or id that cannot be one chunk of a key expression."""
+
+
+def validate_name(s: str, what: str = "name") -> str:
+    """Return ``s`` if it is a safe key chunk: 1..128 characters, none of ``/ * $ ? #``, whitespace or control characters, not starting with ``@``."""
+    if type(s) is not str:
+        raise KeyNameError(f"{what}: expected a string, got {type(s).__name__}")
+    if not _NAME_RE.fullmatch(s):
+        raise KeyNameError(f"{what} {s[:40]!r} is not 1..{MAX_NAME_CHARS} characters without / * $ ? # @-prefix, spaces or control characters")
+    return s
+
+
+def _root(run: str) -> str:
+    return f"{ROOT}/{validate_name(run, 'run')}"
+
+
+# -- concrete keys ----------------------------------------------------------------------
+
+
+def actor_state(run: str, actor_id: str) -> str:
+    """``lfi/<run>/actor/<id>/state``: the actor's per-step telemetry (to overseer and monitor)."""
+    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/state"
+
+
+def overseer_command(run: str, actor_id: str) -> str:
+    """``lfi/<run>/overseer/<id>/command``: the overseer's verdicts for actor ``<id>``."""
+    return f"{_root(run)}/overseer/{validate_name(actor_id, 'actor id')}/command"
+
+
+def learner_ingest(run: str) -> str:
+    """``lfi/<run>/learner/ingest``: segments go here as query payloads; the reply is the ack."""
+    return f"{_root(run)}/learner/ingest"
+
+
+def learner_weights(run: str) -> str:
+    """``lfi/<run>/learner/weights``: each new weights version is put here; a queryable returns the latest."""
+    return f"{_root(run)}/learner/weights"
+
+
+def metrics(run: str, role: str, ident: str) -> str:
+    """``lfi/<run>/<role>/<id>/metrics``."""
+    return f"{_root(run)}/{validate_name(role, 'role')}/{validate_name(ident, 'id')}/metrics"
+
+
+def alive(run: str, role: str, ident: str) -> str:
+    """``lfi/<run>/alive/<role>/<id>``: the liveliness token of one process."""
+    return f"{_root(run)}/alive/{validate_name(role, 'role')}/{validate_name(ident, 'id')}"
+
+
+# -- wildcards --------------------------------------------------------------------------
+
+
+def all_actor_states(run: str) -> str:
+    """``lfi/<run>/actor/*/state``."""
+    return f"{_root(run)}/actor/*/state"
+
+
+def all_alive(run: str) -> str:
+    """``lfi/<run>/alive/**``."""
+    return f"{_root(run)}/alive/**"
+
+
+def all_metrics(run: str) -> str:
+    """``lfi/<run>/*/*/metrics``: every role's and id's metrics."""
+    return f"{_root(run)}/*/*/metrics"
+
+
+# -- parsing received keys ----------------------------------------------------------------
+
+
+def parse_alive(run: str, key: str) -> tuple[str, str]:
+    """``(role, id)`` of a liveliness key of this run; KeyNameError for any other key."""
+    prefix = f"{_root(run)}/alive/"
+    parts = key[len(prefix) :].split("/") if key.startswith(prefix) else []
+    if len(parts) != 2:
+        raise KeyNameError(f"{key!r} is not a liveliness key {prefix}<role>/<id>")
+    return validate_name(parts[0], "role"), validate_name(parts[1], "id")
+
+
+def parse_actor_state(run: str, key: str) -> str:
+    """The actor id of an ``lfi/<run>/actor/<id>/state`` key; KeyNameError for any other key."""
+    prefix = f"{_root(run)}/actor/"
+    if not (key.startswith(prefix) and key.endswith("/state")):
+        raise KeyNameError(f"{key!r} is not an actor state key {prefix}<id>/state")
+    return validate_name(key[len(prefix) : -len("/state")], "actor id")
