@@ -54,9 +54,14 @@ class LearnedPolicy:
     """
 
     def __init__(self, model_settings, payload: dict | None = None):
+        import torch
+
         from common.models import build_model
 
-        self.model = build_model(model_settings)
+        # The initial values are overwritten by the weights; drawing them must not move
+        # the global torch generator that a learner in the same process trains with.
+        with torch.random.fork_rng(devices=[]):
+            self.model = build_model(model_settings)
         self.model.eval()
         self.version = -1
         if payload is not None:

@@ -157,3 +157,16 @@ def test_random_interventions_label_each_kept_step_exactly_once(mode):
             ep = episodes[e]
             near = any(ep[u] == "e" for u in range(t + 1, min(t + 5, len(ep)))) or any(ep[u] == "e" for u in range(max(t - 3, 0), t))
             assert near, (e, t)
+
+
+def test_noisy_demonstration_is_labelled_with_the_clean_expert_action():
+    out = []
+    bt = Backtracker(BacktrackSettings(mode="demo", k=0, demo_segment_steps=3), out.append, actor_id="car")
+    bt.add_first(0)
+    for t in range(3):
+        clean, noisy = np.array([0.1 * t, 0.0], np.float32), np.array([0.1 * t + 0.3, 0.0], np.float32)
+        bt.add(Step(t, obs(t), 10.0, 0, noisy, DRIVER_EXPERT, 0, 0.2 * t, 2.0 * t, expert_action=clean))
+    bt.reset()
+    (seg,) = out
+    np.testing.assert_allclose(seg.label[:, 0], [0.0, 0.1, 0.2], atol=1e-6)
+    np.testing.assert_allclose(seg.action[:, 0], [0.3, 0.4, 0.5], atol=1e-6)

@@ -1,0 +1,234 @@
+"""Zenoh session helpers shared by every service: options, sessions, liveliness, reliable puts.
+
+This module owns how a process joins the bus. `ZenohOptions` is the one block of
+Zenoh settings every command takes (mode, connect, listen, config file, scouting,
+lease); `zenoh_options` builds it from CLI values; `zenoh_config` turns it into a
+`zenoh.Config`; `open_session` opens a session that is closed whatever happens (a
+process still holding a callback subscriber hangs at interpreter exit, DESIGN.md §6).
+`declare_alive` / `watch_alive` are crash detection over liveliness tokens, and
+`put_reliable` is a put that is never silently dropped under load (the default
+congestion control drops). Service loops receive through FIFO channels so that Zenoh's
+threads only enqueue and the loop does the work (DESIGN.md §5)::
+
+    options = zenoh_options(connect=["tcp/127.0.0.1:7447"])
+    with open_session(options) as session:
+        token = declare_alive(session, run, "actor", "car-0")
+        with watch_alive(session, run) as watch:
+            ...
+            for event in watch.poll():          # in the loop, never blocks
+                log.info("%s/%s alive=%s", event.role, event.ident, event.alive)
+        put_reliable(session, keys.learner_weights(run), payload)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import queue
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from common import keys
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+MODES = ("client", "peer", "router")
+
+
+@dataclass
+class ZenohOptions:
+    """How this process joins the Zenoh network; one block shared by every command."""
+
+    mode: str | None = "client"
+    """client (the default: talk through the local router), peer or router; None: as the config file says."""
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_CONNECT])
+    """Endpoints to connect to, e.g. tcp/127.0.0.1:7447 (the local router); empty: as the config file says."""
+    listen: list[str] = field(default_factory=list)
+    """Endpoints to listen on (routers, peers); empty: as the config file says."""
+    config_file: str | None = None
+    """A Zenoh JSON5 config file loaded first; the other options override what it sets."""
+    multicast_scouting: bool = False
+    """Discover peers and routers by UDP multicast; off so that only the named endpoints are used."""
+    link_lease_ms: int | None = None
+    """transport/link/tx/lease: how soon a peer that vanished without closing its socket is declared gone (Zenoh's default 10 s)."""
+    gossip: bool | None = None
+    """scouting/gossip/enabled; False in tests so that loopback sessions learn of no one but who they name; None: Zenoh's default."""
+
+    def __post_init__(self):
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"zenoh mode {self.mode!r} is not one of {MODES}")
+        if self.link_lease_ms is not None and self.link_lease_ms <= 0:
+            raise ValueError(f"link lease must be a positive number of milliseconds, got {self.link_lease_ms}")
+
+
+def zenoh_options(
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    mode: str | None = None,
+    zenoh_config: str | None = None,
+) -> ZenohOptions:
+    """`ZenohOptions` from CLI values, where None means "not given on the command line".
+
+    Without a config file, what is not given takes `ZenohOptions`' defaults (a client
+    of the router on tcp/127.0.0.1:7447); with one, it is left to the file.
+    """
+    if zenoh_config is None:
+        return ZenohOptions(mode=mode or "client", connect=list(connect) if connect else [DEFAULT_CONNECT], listen=list(listen or []))
+    return ZenohOptions(mode=mode, connect=list(connect or []), listen=list(listen or []), config_file=zenoh_config)
+
+
+def zenoh_config(options: ZenohOptions) -> zenoh.Config:
+    """The `zenoh.Config` for ``options``: the file if any, then each option written over it."""
+    if options.config_file:
+        path = Path(options.config_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"zenoh config file {path} does not exist")
+        conf = zenoh.Config.from_file(str(path))
+    else:
+        conf = zenoh.Config()
+
+    def put(key: str, value) -> None:
+        # insert_json5 takes JSON5 text, not Python values.
+        conf.insert_json5(key, json.dumps(value))
+
+    if options.mode is not None:
+        put("mode", options.mode)
+    if options.connect:
+        put("connect/endpoints", list(options.connect))
+    if options.listen:
+        put("listen/endpoints", list(options.listen))
+    put("scouting/multicast/enabled", bool(options.multicast_scouting))
+    if options.gossip is not None:
+        put("scouting/gossip/enabled", bool(options.gossip))
+    if options.link_lease_ms is not None:
+        put("transport/link/tx/lease", int(options.link_lease_ms))
+    return conf
+
+
+@contextlib.contextmanager
+def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session]:
+    """A Zenoh session, closed on leaving the block however it is left.
+
+    Closing undeclares everything the session declared, including callback
+    subscribers, which would otherwise keep the interpreter from exiting.
+    """
+    conf = options if isinstance(options, zenoh.Config) else zenoh_config(options)
+    session = zenoh.open(conf)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def put_reliable(session: zenoh.Session, key: str, payload: bytes, *, express: bool = False, priority: zenoh.Priority | None = None) -> None:
+    """Put that waits for room in the send queue instead of dropping (segments, weights, verdicts).
+
+    ``express=True`` sends at once rather than batching (verdicts: latency matters).
+    """
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=express, priority=priority)
+
+
+# -- liveliness ---------------------------------------------------------------------------
+
+
+def declare_alive(session: zenoh.Session, run: str, role: str, ident: str) -> zenoh.LivelinessToken:
+    """This process's liveliness token at ``lfi/<run>/alive/<role>/<id>``; it lives as long as the session (or `undeclare`)."""
+    return session.liveliness().declare_token(keys.alive(run, role, ident))
+
+
+@dataclass(frozen=True)
+class AliveEvent:
+    """A process of the run came up (``alive``) or went away: closed, crashed, or its link lease ran out."""
+
+    role: str
+    ident: str
+    alive: bool
+    key: str
+
+
+AliveSink = Callable[[AliveEvent], object] | queue.Queue | zenoh.handlers.FifoChannel | zenoh.handlers.RingChannel
+
+
+class AliveWatch:
+    """Liveliness changes under ``lfi/<run>/alive/**``, tokens already present included.
+
+    Made by `watch_alive`. With a channel (the default: a FIFO of 1024), the loop calls
+    `poll` to take the events that arrived; with a callable or a `queue.Queue`, each
+    event is handed over on a Zenoh thread as it arrives (the callable must only
+    enqueue). `close` (or leaving the ``with`` block) undeclares the subscriber.
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, sink: AliveSink | None = None):
+        self.run = run
+        self.key = keys.all_alive(run)
+        self._callback: Callable[[AliveEvent], object] | None = None
+        if sink is None:
+            sink = zenoh.handlers.FifoChannel(1024)
+        if isinstance(sink, queue.Queue):
+            self._callback = sink.put_nowait
+        elif callable(sink):
+            self._callback = sink
+        if self._callback is not None:
+            handler = self._on_sample
+        else:
+            handler = sink
+        # history=True: the tokens that exist now arrive first, on the same ordered stream
+        # as later changes, so a token that dies just after we look cannot be reported
+        # alive after its DELETE (a separate liveliness().get could answer out of order).
+        self._sub = session.liveliness().declare_subscriber(self.key, handler, history=True)
+
+    def _event(self, sample: zenoh.Sample) -> AliveEvent | None:
+        key = str(sample.key_expr)
+        try:
+            role, ident = keys.parse_alive(self.run, key)
+        except keys.KeyNameError:
+            log.warning("ignoring liveliness token %r: not <role>/<id> under %s", key, self.key)
+            return None
+        return AliveEvent(role=role, ident=ident, alive=sample.kind == zenoh.SampleKind.PUT, key=key)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh thread: an exception here would only be printed by Zenoh.
+        try:
+            event = self._event(sample)
+            if event is not None:
+                self._callback(event)
+        except Exception:
+            log.exception("liveliness sink failed on %s", sample.key_expr)
+
+    def poll(self, limit: int | None = None) -> list[AliveEvent]:
+        """The events received since the last poll (channel sinks only); never blocks."""
+        if self._callback is not None:
+            raise RuntimeError("poll() reads the watch's channel; this watch hands events to its sink instead")
+        events: list[AliveEvent] = []
+        while limit is None or len(events) < limit:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            event = self._event(sample)
+            if event is not None:
+                events.append(event)
+        return events
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):  # already undeclared, or the session closed first
+            self._sub.undeclare()
+
+    def __enter__(self) -> AliveWatch:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def watch_alive(session: zenoh.Session, run: str, sink: AliveSink | None = None) -> AliveWatch:
+    """Watch the run's liveliness tokens: a PUT event for each present and new one, a DELETE when one goes.
+
+    ``sink``: None (poll the returned watch), a `zenoh.handlers.FifoChannel` or
+    `RingChannel` (likewise), a `queue.Queue` or a callable taking an `AliveEvent`.
+    """
+    return AliveWatch(session, run, sink)

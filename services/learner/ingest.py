@@ -1,0 +1,157 @@
+"""The learner's side of durable segment delivery: the ingest queryable, acked only after the fsync.
+
+`IngestServer` declares the queryable on ``lfi/<run>/learner/ingest`` with a FIFO
+channel, so Zenoh's threads only enqueue the queries; the learner's loop thread calls
+`serve_pending` between training steps to decode each segment (`common.codec`), add
+it to the `SegmentStore` (which fsyncs before it returns) and only then reply with an
+ack: ``stored`` for a new segment, ``duplicate`` for one already held (a re-send after
+a lost ack: acked so the actor deletes its spool file, not stored twice). A payload
+that does not decode gets an error reply and is counted and logged, never raised.
+Why the loop thread rather than a worker of its own: the store and the sampler are
+single-threaded, and the ``on_segment`` hook that indexes new samples can then touch
+the sampler without locks; an ack waits at most one training step (tens of ms, far
+under the actor's query timeout), and a learner that stalls longer only makes actors
+re-send, which the store deduplicates. The learner's loop::
+
+    with SegmentStore(run_dir / "dataset") as store, IngestServer(session, run) as ingest:
+        sampler = Sampler.from_store(store)
+        while training:
+            ingest.serve_pending(store, on_segment=lambda seg, added: added and sampler.add(seg))
+            step(sampler.sample_subgoal(64, k=5, rng=rng))
+        # waiting for data rather than training: ingest.serve_pending(store, ..., timeout=0.5)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from common import keys
+from common.codec import MAX_MESSAGE_BYTES, CodecError, decode_segment, encode_ack
+from common.segment import Segment
+from services.learner.dataset import SegmentStore
+
+log = logging.getLogger(__name__)
+
+OnSegment = Callable[[Segment, bool], object]
+"""``on_segment(segment, added)``: called after the ack, with the stored copy; ``added`` False for a duplicate."""
+
+
+@dataclass
+class IngestCounters:
+    """What the ingest server has done since it started (a snapshot from `IngestServer.counters`)."""
+
+    received: int = 0
+    """Queries taken from the channel."""
+    stored: int = 0
+    """New segments written to the data set and acked."""
+    duplicates: int = 0
+    """Segments already in the data set: acked again, not stored."""
+    rejected: int = 0
+    """Payloads refused with an error reply (missing, oversized, not a valid segment)."""
+    failed: int = 0
+    """Valid segments the store could not write (an OSError); the actor retries them."""
+
+
+class IngestServer:
+    """The ``learner/ingest`` queryable and the loop-side work of answering it.
+
+    ``capacity`` bounds the queries waiting in the channel (past it, Zenoh's receiving
+    thread blocks: back-pressure on the actors rather than unbounded memory);
+    ``max_payload`` refuses bigger segments before they are parsed.
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, *, capacity: int = 256, max_payload: int = MAX_MESSAGE_BYTES["segment"]):
+        self.key = keys.learner_ingest(run)
+        self.max_payload = max_payload
+        self._counters = IngestCounters()
+        # complete=True: this one queryable holds the whole answer for its key.
+        self._queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(capacity), complete=True)
+        log.info("serving ingest on %s", self.key)
+
+    @property
+    def counters(self) -> IngestCounters:
+        return dataclasses.replace(self._counters)
+
+    def serve_pending(self, store: SegmentStore, on_segment: OnSegment | None = None, *, timeout: float = 0.0, max_queries: int | None = None) -> int:
+        """Answer the queries waiting now; return how many were handled.
+
+        With ``timeout`` > 0, wait up to that many seconds for a first query if none
+        is waiting. ``max_queries`` caps the work of one call (a training step should
+        not wait behind a burst). An exception from ``on_segment`` propagates; its
+        segment is durable and acked by then, the queries after it stay queued.
+        """
+        deadline = time.monotonic() + timeout
+        handled, nap = 0, 0.0005
+        while max_queries is None or handled < max_queries:
+            query = self._queryable.try_recv()
+            if query is None:
+                if handled or time.monotonic() >= deadline:
+                    break
+                # The channel has no timed receive and a blocking recv() cannot be
+                # interrupted by undeclare, so poll, backing off to 10 ms when idle.
+                time.sleep(min(nap, max(deadline - time.monotonic(), 0.0)))
+                nap = min(2 * nap, 0.01)
+                continue
+            handled += 1
+            self._counters.received += 1
+            with query:  # finalises the query on exit, so the querier stops waiting at once
+                result = self._answer(query, store)
+            if result is not None and on_segment is not None:
+                on_segment(*result)
+        return handled
+
+    def _answer(self, query: zenoh.Query, store: SegmentStore) -> tuple[Segment, bool] | None:
+        payload = query.payload
+        if payload is None or len(payload) == 0:
+            return self._reject(query, "no payload")
+        if len(payload) > self.max_payload:
+            # Checked on the ZBytes, before copying it out.
+            return self._reject(query, f"payload of {len(payload)} bytes, over the {self.max_payload}-byte cap")
+        try:
+            segment = decode_segment(payload.to_bytes())
+        except CodecError as e:
+            return self._reject(query, str(e))
+        try:
+            added = store.add(segment)  # durable (fsynced) when it returns
+        except CodecError as e:
+            return self._reject(query, str(e))
+        except OSError as e:
+            self._counters.failed += 1
+            log.error("could not store segment %r: %s; the actor will re-send it", segment.segment_id, e)
+            query.reply_err(f"learner could not store the segment: {e}"[:500].encode())
+            return None
+        query.reply(self.key, encode_ack(segment.segment_id, stored=added, duplicate=not added))
+        if added:
+            self._counters.stored += 1
+        else:
+            self._counters.duplicates += 1
+            log.debug("segment %r re-sent; acked as a duplicate", segment.segment_id)
+        return store.get(segment.segment_id), added
+
+    def _reject(self, query: zenoh.Query, reason: str) -> None:
+        self._counters.rejected += 1
+        log.warning("refused a payload on %s: %s", query.key_expr, reason)
+        query.reply_err(f"refused: {reason}"[:500].encode())
+        return None
+
+    def close(self) -> None:
+        """Undeclare the queryable; queries still queued get an error reply so their senders retry at once."""
+        with contextlib.suppress(zenoh.ZError):  # the session was closed first
+            while (query := self._queryable.try_recv()) is not None:
+                with query:
+                    query.reply_err(b"learner is shutting down")
+        with contextlib.suppress(zenoh.ZError):
+            self._queryable.undeclare()
+
+    def __enter__(self) -> IngestServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,100 @@
+"""The learner: it learns, it is reproducible, and a checkpoint resumes it exactly."""
+
+import numpy as np
+import pytest
+import torch
+
+from common.models import ModelSettings
+from common.segment import Segment
+from services.learner.dataset import SegmentStore
+from services.learner.learner import Learner, LearnerSettings
+
+STACK, SIDE = 4, 36
+
+
+def segment(i, n=30, steer=0.5):
+    rng = np.random.default_rng(i)
+    labelled = np.ones(n, dtype=bool)
+    labelled[-5:] = False  # look-ahead
+    return Segment(
+        segment_id=f"car/{i}/0", actor_id="car", episode=i, mode="lbb", stack=STACK,
+        steps=np.arange(n, dtype=np.int64),
+        frames=rng.integers(0, 256, (STACK - 1 + n, SIDE, SIDE), dtype=np.uint8),
+        speed=np.full(n, 10.0, np.float32), command=np.zeros(n, np.int8),
+        action=np.zeros((n, 2), np.float32), label=np.tile(np.float32([steer, 1.0]), (n, 1)),
+        labelled=labelled, backtracked=np.zeros(n, bool), driver=np.ones(n, np.uint8),
+        policy_version=np.zeros(n, np.int64), sim_time=np.arange(n) * 0.2, distance=np.arange(n) * 2.0,
+    )
+
+
+def make(tmp_path, policy, name="a", seed=0):
+    settings = LearnerSettings(policy=policy, k=3, batch_size=16, seed=seed, threads=1, model=ModelSettings(frame_size=SIDE))
+    store = SegmentStore(tmp_path / name)
+    learner = Learner(settings, store)
+    for i in range(4):
+        learner.add(segment(i))
+    return learner, store
+
+
+def params(learner):
+    return [p.detach().clone() for p in learner.model.parameters()]
+
+
+@pytest.mark.parametrize("policy", ["branched", "subgoal"])
+def test_training_fits_a_constant_target(tmp_path, policy):
+    learner, store = make(tmp_path, policy)
+    first = learner.train(5, progress_every=0)["loss"]
+    last = learner.train(60, progress_every=0)["loss"]
+    store.close()
+    assert last < 0.5 * first
+    assert learner.gradient_steps == 65
+
+
+def test_duplicates_are_not_sampled_twice(tmp_path):
+    learner, store = make(tmp_path, "branched")
+    assert learner.add(segment(0)) is False
+    assert len(store) == 4 and learner.sampler.n_eligible() == 4 * 25
+    store.close()
+
+
+@pytest.mark.parametrize("policy", ["branched", "subgoal"])
+def test_checkpoint_resumes_bit_for_bit(tmp_path, policy):
+    a, store_a = make(tmp_path, policy, "a")
+    a.train(3, progress_every=0)
+    a.publish()
+    a.save(tmp_path / "ckpt")
+    a.train(4, progress_every=0)
+    uninterrupted = params(a)
+    store_a.close()
+
+    b, store_b = make(tmp_path, policy, "b")
+    b.train(1, progress_every=0)  # wander off first: restore must bring everything back
+    assert b.restore(tmp_path / "ckpt")
+    assert b.version == 0 and b.gradient_steps == 3
+    b.train(4, progress_every=0)
+    store_b.close()
+    for x, y in zip(uninterrupted, params(b)):
+        assert torch.equal(x, y)
+
+
+def test_same_seed_same_weights_other_seed_other_weights(tmp_path):
+    runs = []
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        learner, store = make(tmp_path, "subgoal", name, seed=seed)
+        learner.train(3, progress_every=0)
+        runs.append(params(learner))
+        store.close()
+    assert all(torch.equal(x, y) for x, y in zip(runs[0], runs[1]))
+    assert not all(torch.equal(x, y) for x, y in zip(runs[0], runs[2]))
+
+
+def test_restore_refuses_a_checkpoint_of_the_other_policy(tmp_path):
+    a, store_a = make(tmp_path, "branched", "a")
+    a.publish()
+    a.save(tmp_path / "ckpt")
+    store_a.close()
+    b, store_b = make(tmp_path, "subgoal", "b")
+    with pytest.raises(ValueError, match="branched policy"):
+        b.restore(tmp_path / "ckpt")
+    store_b.close()
+    assert b.restore(tmp_path / "nothing-here") is False
