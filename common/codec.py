@@ -44,6 +44,7 @@ MAX_MESSAGE_BYTES = {
     "verdict": 64 * 1024,
     "ack": 64 * 1024,
     "metrics": 64 * 1024,
+    "weights": 256 * 1024 * 1024,
 }
 """Largest payload accepted (and produced) per message kind, bytes."""
 
@@ -57,6 +58,7 @@ MAX_ID_CHARS = 128
 MAX_TEXT_CHARS = 1024
 MAX_EXTRA_ITEMS = 64
 MAX_METRIC_ITEMS = 256
+MAX_WEIGHT_TENSORS = 1024
 
 SEGMENT_MODES = ("demo", "col", "lbb")
 """Collection modes a segment may name (the actor's backtracker defines them)."""
@@ -92,7 +94,7 @@ def _refuse_ext(code, data):
     raise CodecError(f"msgpack extension type {code} is not allowed")
 
 
-def _unpack(data, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
+def _unpack(data, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = (), max_array: int = _MAX_ARRAY) -> dict:
     """Parse the envelope of a `kind` message and check its keys; return the map."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise CodecError(f"{kind}: expected bytes, got {type(data).__name__}")
@@ -110,7 +112,7 @@ def _unpack(data, kind: str, required: tuple[str, ...], optional: tuple[str, ...
             ext_hook=_refuse_ext,
             max_str_len=_MAX_STR,
             max_bin_len=cap,
-            max_array_len=_MAX_ARRAY,
+            max_array_len=max_array,
             max_map_len=_MAX_MAP,
             max_ext_len=0,
         )
@@ -571,3 +573,50 @@ def encode_metrics(role: str, id: str, values: Mapping) -> bytes:  # noqa: A002 
 @_on_receipt("metrics")
 def decode_metrics(data: bytes) -> MetricsMessage:
     return _metrics_from_body(_unpack(data, "metrics", ("role", "id", "values")))
+
+
+# -- weights (learner -> actors) --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WeightsMessage:
+    """One version of the policy's weights, for `learner/weights`."""
+
+    version: int
+    policy: str
+    """The policy kind the weights are for (branched, subgoal)."""
+    fingerprint: str
+    """`common.weights.fingerprint` of the architecture: names, dtypes and shapes."""
+    payload: dict
+    """Named tensors, ready for `common.weights.load_named_tensors` (which checks them against the model)."""
+
+
+def _weights_from_body(body: dict) -> WeightsMessage:
+    version = _int(body["version"], "weights.version", lo=0)
+    policy = _ident(body["policy"], "weights.policy")
+    fingerprint = _text(body["fingerprint"], "weights.fingerprint", max_chars=128, empty_ok=False)
+    tensors = body["tensors"]
+    if not isinstance(tensors, list) or len(tensors) > MAX_WEIGHT_TENSORS:
+        raise CodecError(f"weights.tensors: expected a list of at most {MAX_WEIGHT_TENSORS} tensors")
+    for i, t in enumerate(tensors):
+        if not isinstance(t, dict) or set(t) != {"name", "dtype", "shape", "data"}:
+            raise CodecError(f"weights.tensors[{i}]: expected a map of name, dtype, shape, data")
+        _text(t["name"], f"weights.tensors[{i}].name", empty_ok=False)
+        _text(t["dtype"], f"weights.tensors[{i}].dtype", max_chars=16, empty_ok=False)
+        if not isinstance(t["shape"], list) or not all(type(d) is int and 0 <= d < 2**31 for d in t["shape"]):
+            raise CodecError(f"weights.tensors[{i}].shape: expected a list of non-negative ints")
+        if not isinstance(t["data"], (bytes, bytearray)):
+            raise CodecError(f"weights.tensors[{i}].data: expected bytes")
+    return WeightsMessage(version, policy, fingerprint, {"version": version, "tensors": tensors})
+
+
+def encode_weights(payload: Mapping, policy: str, fingerprint: str) -> bytes:
+    """`payload` is `common.weights.to_named_tensors(model, version)`."""
+    body = {"version": payload["version"], "policy": policy, "fingerprint": fingerprint, "tensors": list(payload["tensors"])}
+    msg = _weights_from_body(body)
+    return _pack("weights", {"version": msg.version, "policy": msg.policy, "fingerprint": msg.fingerprint, "tensors": body["tensors"]})
+
+
+@_on_receipt("weights")
+def decode_weights(data: bytes) -> WeightsMessage:
+    return _weights_from_body(_unpack(data, "weights", ("version", "policy", "fingerprint", "tensors"), max_array=MAX_WEIGHT_TENSORS))

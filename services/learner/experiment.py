@@ -187,7 +187,7 @@ def drive(s, learner, policy, seed, minutes, backtrack, overseer, noise=None) ->
     """One actor drives `minutes` under the overseer; every segment goes straight into the learner."""
     env = DrivingEnv(dataclasses.replace(s.world, seed=seed))
     adder = Backtracker(backtrack, sink=learner.add, actor_id=ACTOR_ID)
-    actor = Actor(ACTOR_ID, env, policy, LocalOverseerLink(Overseer(dataclasses.replace(overseer, seed=seed)), ACTOR_ID), [adder], demonstration_noise=noise)
+    actor = Actor(ACTOR_ID, env, policy, LocalOverseerLink(Overseer(overseer), ACTOR_ID), [adder], demonstration_noise=noise)
     try:
         return actor.run(minutes * 60.0)
     finally:

@@ -10,7 +10,9 @@ publishes versioned weights as named tensors. In Acme's terms::
     payload = learner.publish()          # version += 1; named tensors for the actors
     learner.save(run_dir / "checkpoints")
 
-Training is bit-reproducible on the CPU for a fixed seed and thread count: every
+Training is bit-reproducible on the CPU for a fixed seed and thread count, whatever
+the order segments arrived in (batches are drawn over the segments in a canonical
+order): every
 random draw (batches, augmentation shifts, dropout) comes from generators the learner
 owns, deterministic algorithms are switched on, and checkpoints carry the generators'
 states so a restored learner continues exactly where the saved one stopped.
@@ -81,7 +83,8 @@ class Learner:
         self.model = build_model(s.model)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=s.lr)
         self.store = store
-        self.sampler = Sampler.from_store(store)
+        self.sampler = canonical_sampler(store)
+        self._sampler_stale = False
         self.rng = np.random.default_rng(s.seed)
         self.augment_rng = torch.Generator().manual_seed(s.seed)
         self.version = -1
@@ -94,14 +97,15 @@ class Learner:
     def add(self, segment: Segment) -> bool:
         """Store a segment (durably, once) and make its steps sampleable; False if it was a duplicate."""
         added = self.store.add(segment)
-        if added:
-            self.sampler.add(segment)
+        self._sampler_stale |= added
         return added
 
     # -- training ----------------------------------------------------------------------
     def step(self) -> dict[str, float]:
         """One gradient step on one batch; returns its loss terms."""
         s = self.settings
+        if self._sampler_stale:
+            self.sampler, self._sampler_stale = canonical_sampler(self.store), False
         if s.policy == "subgoal":
             batch = self.sampler.sample_subgoal(s.batch_size, s.k, self.rng)
         else:
@@ -200,6 +204,14 @@ class Learner:
                 t = random_shift(t, pad, generator=self.augment_rng)
             out[name] = t
         return out
+
+
+def canonical_sampler(store: SegmentStore) -> Sampler:
+    """A sampler over the store's segments in a fixed order (actor, episode, first step).
+
+    Batches then depend on which segments arrived, not on the order they arrived in,
+    so a learner fed over the bus trains exactly as one fed in process."""
+    return Sampler(sorted(store.segments(), key=lambda seg: (seg.actor_id, seg.episode, int(seg.steps[0]))))
 
 
 def _symlink_tmp(directory: Path, target: str) -> Path:

@@ -5,9 +5,10 @@ vehicle it watches and returns that step's `Verdict`. It implements the paper's
 effective policy π_eff: the expert drives at step t when the danger judgement p_c
 fired at step t − k*, where k* is the reaction delay; the takeover lasts until the
 vehicle has been judged safe for a hold time. The decision is a deterministic
-function of the features seen and the seed: each vehicle has its own state and its
-own random stream (seeded from the overseer seed and the vehicle id), so one
-overseer watching many vehicles decides for each exactly as it would alone.
+function of the features seen and the seed: each vehicle has its own state and each
+of its episodes its own random stream (seeded from the overseer seed, the vehicle id
+and the episode id), so one overseer watching many vehicles decides for each exactly
+as it would alone, and a restarted overseer decides a new episode as the old would have.
 """
 
 from __future__ import annotations
@@ -113,7 +114,7 @@ _PREDICTION_STEP_S = 0.05
 class _Watch:
     """What the overseer remembers about one vehicle."""
 
-    rng: np.random.Generator
+    rng: np.random.Generator | None = None
     episode: int = -1
     last_step: int = -1
     takeover: bool = False
@@ -137,6 +138,7 @@ class Overseer:
         w = self._watch(vehicle_id)
         if episode != w.episode:
             w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps = episode, -1, False, None, 0
+            w.rng = np.random.default_rng([self.settings.seed, zlib.crc32(vehicle_id.encode()), episode])
         if f.step <= w.last_step:
             raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
         w.last_step = f.step
@@ -166,7 +168,4 @@ class Overseer:
         return max(1, int(round(self.settings.hold_s / self.dt)))
 
     def _watch(self, vehicle_id: str) -> _Watch:
-        if vehicle_id not in self._watches:
-            seed = [self.settings.seed, zlib.crc32(vehicle_id.encode())]
-            self._watches[vehicle_id] = _Watch(rng=np.random.default_rng(seed))
-        return self._watches[vehicle_id]
+        return self._watches.setdefault(vehicle_id, _Watch())

@@ -355,3 +355,26 @@ def test_fuzz_decoders_raise_only_codec_error():
                 refused += 1
     # Most mutations must be caught; a few (a flipped bit in a frame) are legal messages.
     assert refused > 8000 and accepted > 0
+
+
+# -- weights ------------------------------------------------------------------------------
+
+
+def test_weights_round_trip_into_a_fresh_model_and_bad_ones_are_refused():
+    import torch
+
+    from common.codec import decode_weights, encode_weights
+    from common.models import ModelSettings, build_model
+    from common.weights import fingerprint, load_named_tensors, to_named_tensors
+
+    torch.manual_seed(0)
+    a = build_model(ModelSettings(policy="subgoal", frame_size=36))
+    b = build_model(ModelSettings(policy="subgoal", frame_size=36))
+    data = encode_weights(to_named_tensors(a, 7), "subgoal", fingerprint(a))
+    msg = decode_weights(data)
+    assert (msg.version, msg.policy, msg.fingerprint) == (7, "subgoal", fingerprint(b))
+    assert load_named_tensors(b, msg.payload) == 7
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    for bad in (data[:-10], b"\x00" * 10, data.replace(b"weights", b"weightz", 1)):
+        with pytest.raises(CodecError):
+            decode_weights(bad)

@@ -53,6 +53,7 @@ def test_training_fits_a_constant_target(tmp_path, policy):
 def test_duplicates_are_not_sampled_twice(tmp_path):
     learner, store = make(tmp_path, "branched")
     assert learner.add(segment(0)) is False
+    learner.step()
     assert len(store) == 4 and learner.sampler.n_eligible() == 4 * 25
     store.close()
 
@@ -98,3 +99,17 @@ def test_restore_refuses_a_checkpoint_of_the_other_policy(tmp_path):
         b.restore(tmp_path / "ckpt")
     store_b.close()
     assert b.restore(tmp_path / "nothing-here") is False
+
+
+def test_arrival_order_does_not_change_training(tmp_path):
+    weights = []
+    for name, order in (("fwd", [0, 1, 2, 3]), ("rev", [3, 1, 0, 2])):
+        settings = LearnerSettings(policy="subgoal", k=3, batch_size=16, seed=0, threads=1, model=ModelSettings(frame_size=SIDE))
+        store = SegmentStore(tmp_path / name)
+        learner = Learner(settings, store)
+        for i in order:
+            learner.add(segment(i))
+        learner.train(3, progress_every=0)
+        weights.append(params(learner))
+        store.close()
+    assert all(torch.equal(x, y) for x, y in zip(*weights))
