@@ -2,7 +2,8 @@
 
 This module owns how a process joins the bus. `ZenohOptions` is the one block of
 Zenoh settings every command takes (mode, connect, listen, config file, scouting,
-lease); `zenoh_options` builds it from CLI values; `zenoh_config` turns it into a
+lease); `zenoh_options` builds it from CLI values (declared on a typer command with
+`ConnectOption`, `ListenOption`, `ModeOption`, `ZenohConfigOption`); `zenoh_config` turns it into a
 `zenoh.Config`; `open_session` opens a session that is closed whatever happens (a
 process still holding a callback subscriber hangs at interpreter exit, DESIGN.md §6).
 `declare_alive` / `watch_alive` are crash detection over liveliness tokens, and
@@ -29,7 +30,9 @@ import queue
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
+import typer
 import zenoh
 
 from common import keys
@@ -66,6 +69,16 @@ class ZenohOptions:
             raise ValueError(f"link lease must be a positive number of milliseconds, got {self.link_lease_ms}")
 
 
+# The shared block of Zenoh flags, for any typer command:
+#     def command(..., connect: bus.ConnectOption = None, listen: bus.ListenOption = None,
+#                 mode: bus.ModeOption = None, zenoh_config: bus.ZenohConfigOption = None):
+#         options = bus.zenoh_options(connect, listen, mode, zenoh_config)
+ConnectOption = Annotated[list[str] | None, typer.Option("--connect", help=f"Zenoh endpoint to connect to (repeatable); default {DEFAULT_CONNECT}, the local router.")]
+ListenOption = Annotated[list[str] | None, typer.Option("--listen", help="Zenoh endpoint to listen on (repeatable); peers and routers only.")]
+ModeOption = Annotated[str | None, typer.Option("--zenoh-mode", help="Zenoh mode: client (default), peer or router.")]
+ZenohConfigOption = Annotated[str | None, typer.Option("--zenoh-config", help="Zenoh JSON5 config file; the flags above override it.")]
+
+
 def zenoh_options(
     connect: list[str] | None = None,
     listen: list[str] | None = None,
@@ -75,7 +88,9 @@ def zenoh_options(
     """`ZenohOptions` from CLI values, where None means "not given on the command line".
 
     Without a config file, what is not given takes `ZenohOptions`' defaults (a client
-    of the router on tcp/127.0.0.1:7447); with one, it is left to the file.
+    of the router on tcp/127.0.0.1:7447); with one, it is left to the file. The
+    `ConnectOption`, `ListenOption`, `ModeOption` and `ZenohConfigOption` annotations
+    declare the matching typer flags.
     """
     if zenoh_config is None:
         return ZenohOptions(mode=mode or "client", connect=list(connect) if connect else [DEFAULT_CONNECT], listen=list(listen or []))

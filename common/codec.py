@@ -45,6 +45,8 @@ MAX_MESSAGE_BYTES = {
     "ack": 64 * 1024,
     "metrics": 64 * 1024,
     "weights": 256 * 1024 * 1024,
+    "schedule": 64 * 1024,
+    "report": 64 * 1024,
 }
 """Largest payload accepted (and produced) per message kind, bytes."""
 
@@ -620,3 +622,108 @@ def encode_weights(payload: Mapping, policy: str, fingerprint: str) -> bytes:
 @_on_receipt("weights")
 def decode_weights(data: bytes) -> WeightsMessage:
     return _weights_from_body(_unpack(data, "weights", ("version", "policy", "fingerprint", "tensors"), max_array=MAX_WEIGHT_TENSORS))
+
+
+# -- schedule (learner -> actors) and report (actor -> learner): the sync iteration barrier -------
+
+PHASES = ("demonstrate", "drive", "done")
+"""demonstrate: the expert drives (iteration 0's data); drive: the given version drives
+under oversight; done: the run is over, actors stop."""
+
+
+@dataclass(frozen=True)
+class ScheduleMessage:
+    """What every actor does next, for `learner/schedule` (sync schedule)."""
+
+    iteration: int
+    phase: str
+    version: int
+    """Weights version that must drive (-1 while demonstrating)."""
+    minutes: float
+    """Simulated minutes each actor drives in this phase."""
+    collect: str
+    """Collection mode of the phase (demo while demonstrating)."""
+    k: int
+    m: int
+    m_post: int
+    demo_segment_steps: int
+
+
+def _schedule_from_body(body: dict) -> ScheduleMessage:
+    phase = _text(body["phase"], "schedule.phase", max_chars=16)
+    if phase not in PHASES:
+        raise CodecError(f"schedule.phase: {phase!r} is not one of {PHASES}")
+    collect = _text(body["collect"], "schedule.collect", max_chars=16)
+    if collect not in SEGMENT_MODES:
+        raise CodecError(f"schedule.collect: {collect!r} is not one of {SEGMENT_MODES}")
+    minutes = _float(body["minutes"], "schedule.minutes")
+    if minutes < 0:
+        raise CodecError("schedule.minutes: must be >= 0")
+    return ScheduleMessage(
+        iteration=_int(body["iteration"], "schedule.iteration", lo=0),
+        phase=phase,
+        version=_int(body["version"], "schedule.version", lo=-1),
+        minutes=minutes,
+        collect=collect,
+        k=_int(body["k"], "schedule.k", lo=0, hi=MAX_SEGMENT_STEPS),
+        m=_int(body["m"], "schedule.m", lo=0, hi=MAX_SEGMENT_STEPS),
+        m_post=_int(body["m_post"], "schedule.m_post", lo=0, hi=MAX_SEGMENT_STEPS),
+        demo_segment_steps=_int(body["demo_segment_steps"], "schedule.demo_segment_steps", lo=1, hi=MAX_SEGMENT_STEPS),
+    )
+
+
+_SCHEDULE_FIELDS = ("iteration", "phase", "version", "minutes", "collect", "k", "m", "m_post", "demo_segment_steps")
+
+
+def encode_schedule(schedule: ScheduleMessage) -> bytes:
+    msg = _schedule_from_body(dataclasses.asdict(schedule))
+    return _pack("schedule", dataclasses.asdict(msg))
+
+
+@_on_receipt("schedule")
+def decode_schedule(data: bytes) -> ScheduleMessage:
+    return _schedule_from_body(_unpack(data, "schedule", _SCHEDULE_FIELDS))
+
+
+@dataclass(frozen=True)
+class ReportMessage:
+    """An actor's account of one phase, for `learner/report`: sent after all its segments were acknowledged."""
+
+    actor_id: str
+    iteration: int
+    phase: str
+    segments: int
+    """Segments the actor cut in this phase (all acknowledged before the report)."""
+    metrics: dict
+    """`RolloutMetrics` fields (numbers); kept frames as "kept/<mode>"."""
+
+
+def _report_from_body(body: dict) -> ReportMessage:
+    actor_id = _ident(body["actor_id"], "report.actor_id")
+    phase = _text(body["phase"], "report.phase", max_chars=16)
+    if phase not in PHASES:
+        raise CodecError(f"report.phase: {phase!r} is not one of {PHASES}")
+    values = _key_map(body["metrics"], "report.metrics", MAX_METRIC_ITEMS)
+    metrics = {}
+    for k, v in values.items():
+        v = _metric(v, f"report.metrics.{k}")
+        if isinstance(v, str):
+            raise CodecError(f"report.metrics.{k}: expected a number")
+        metrics[k] = v
+    return ReportMessage(
+        actor_id=actor_id,
+        iteration=_int(body["iteration"], "report.iteration", lo=0),
+        phase=phase,
+        segments=_int(body["segments"], "report.segments", lo=0),
+        metrics=metrics,
+    )
+
+
+def encode_report(report: ReportMessage) -> bytes:
+    msg = _report_from_body(dataclasses.asdict(report))
+    return _pack("report", dataclasses.asdict(msg))
+
+
+@_on_receipt("report")
+def decode_report(data: bytes) -> ReportMessage:
+    return _report_from_body(_unpack(data, "report", ("actor_id", "iteration", "phase", "segments", "metrics")))

@@ -1,8 +1,9 @@
 """Real Zenoh on loopback for tests: a router on a free port, client options for it, and polling with deadlines.
 
-A test module starts one router (``with RouterThread() as router``, ~0.5 s to open)
-and opens client sessions with ``open_session(router.client_options())``; multicast
-scouting and gossip are off, so nothing outside the test's own sessions is seen.
+Imported as ``zenoh_helpers`` (tests/conftest.py puts tests/ on sys.path). A test
+module starts one router (``with RouterThread() as router``, ~0.5 s to open) and opens
+client sessions with ``open_session(router.client_options())``; multicast scouting
+and gossip are off, so nothing outside the test's own sessions is seen.
 """
 
 from __future__ import annotations

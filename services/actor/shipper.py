@@ -3,8 +3,9 @@
 `SegmentShipper` owns a spool directory (e.g. ``runs/<run>/spool/<actor>/``). `ship`
 encodes a segment, writes it there atomically (temporary file, fsync, rename, fsync of
 the directory) and returns: from then on the segment survives a crash of the actor.
-A background thread sends the spooled segments, oldest first, one at a time, as the
-payload of a query on ``lfi/<run>/learner/ingest`` and deletes a file only after a
+A background thread sends the spooled segments, oldest first, one at a time (a
+segment the learner refuses goes to the back of the line), as the payload of a query
+on ``lfi/<run>/learner/ingest`` and deletes a file only after a
 reply that decodes as an ack with ``durable`` set for that very segment id. Anything
 else (no learner, a timeout, an error reply, an undecodable reply) is retried with
 exponential back-off (`ShipperSettings`), logged once per change of state rather than
@@ -75,7 +76,7 @@ class ShipperCounters:
     acked: int = 0
     """Segments the learner acknowledged as durable, their spool files deleted."""
     retries: int = 0
-    """Sends that did not end in a durable ack, each followed by a retry."""
+    """Tries that did not end in a durable ack (no learner, no reply, timeout, refusal), each followed by a retry."""
     bytes: int = 0
     """Payload bytes sent, retries included."""
 
@@ -101,6 +102,7 @@ class SegmentShipper:
         self.settings = settings or ShipperSettings()
         self.key = keys.learner_ingest(run)
         self.spool_dir = Path(spool_dir)
+        self._session = session
         self.spool_dir.mkdir(parents=True, exist_ok=True)
         self._lock_fd = _lock_spool(self.spool_dir)
         self._cond = threading.Condition()
@@ -231,6 +233,9 @@ class SegmentShipper:
                 if self._stop.is_set():
                     break
                 segment_id, path = next(iter(self._pending.items()))
+            if self._session.is_closed():
+                log.error("shipper: the session was closed before the shipper; %d segments stay in %s", self.pending(), self.spool_dir)
+                break
             try:
                 outcome, detail, size = self._send(segment_id, path)
             except zenoh.ZError as e:
@@ -251,6 +256,9 @@ class SegmentShipper:
                     self._cond.notify_all()
                 else:
                     self._counters.retries += 1
+                    if outcome == "refused" and segment_id in self._pending:
+                        # A refusal is about this segment: let the others pass while it waits.
+                        self._pending.move_to_end(segment_id)
             if outcome in ("acked", "gone"):
                 if state != "ok":
                     log.info("shipper: delivering again (after %d failed tries: %s)", failures, state)

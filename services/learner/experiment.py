@@ -158,13 +158,18 @@ def run_iteration(s: ExperimentSettings, learner: Learner, iteration: int) -> di
         metrics.takeovers,
         frames_added,
     )
+    return iteration_line(iteration, version, metrics, frames_added, len(learner.store) - segments_before, learner, time.perf_counter() - start)
+
+
+def iteration_line(iteration: int, version: int, metrics: RolloutMetrics, frames_added: int, segments_added: int, learner: Learner, drive_s: float) -> dict:
+    """One line of metrics.jsonl: version `version`'s training round and its drive (every actor's, merged)."""
     terms = learner.last_terms  # the training round that made this version
     return {
         "iteration": iteration,
         "policy_version": version,
         **{k: v for k, v in metrics.to_dict().items() if k != "kept"},
         "frames_added": frames_added,
-        "segments_added": len(learner.store) - segments_before,
+        "segments_added": segments_added,
         "dataset_segments": len(learner.store),
         "dataset_frames": store_frames(learner),
         "losses": {k: v for k, v in terms.items() if k not in ("d_plus", "d_minus", "samples_per_s", "train_s")},
@@ -173,7 +178,7 @@ def run_iteration(s: ExperimentSettings, learner: Learner, iteration: int) -> di
         "samples_per_s": terms.get("samples_per_s"),
         "train_s": terms.get("train_s"),
         "train_steps": learner.gradient_steps,
-        "drive_s": time.perf_counter() - start,
+        "drive_s": drive_s,
     }
 
 

@@ -125,9 +125,9 @@ class IngestServer:
         except OSError as e:
             self._counters.failed += 1
             log.error("could not store segment %r: %s; the actor will re-send it", segment.segment_id, e)
-            query.reply_err(f"learner could not store the segment: {e}"[:500].encode())
+            _send(query.reply_err, f"learner could not store the segment: {e}"[:500].encode())
             return None
-        query.reply(self.key, encode_ack(segment.segment_id, stored=added, duplicate=not added))
+        _send(query.reply, self.key, encode_ack(segment.segment_id, stored=added, duplicate=not added))
         if added:
             self._counters.stored += 1
         else:
@@ -138,7 +138,7 @@ class IngestServer:
     def _reject(self, query: zenoh.Query, reason: str) -> None:
         self._counters.rejected += 1
         log.warning("refused a payload on %s: %s", query.key_expr, reason)
-        query.reply_err(f"refused: {reason}"[:500].encode())
+        _send(query.reply_err, f"refused: {reason}"[:500].encode())
         return None
 
     def close(self) -> None:
@@ -146,7 +146,7 @@ class IngestServer:
         with contextlib.suppress(zenoh.ZError):  # the session was closed first
             while (query := self._queryable.try_recv()) is not None:
                 with query:
-                    query.reply_err(b"learner is shutting down")
+                    _send(query.reply_err, b"learner is shutting down")
         with contextlib.suppress(zenoh.ZError):
             self._queryable.undeclare()
 
@@ -155,3 +155,11 @@ class IngestServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _send(reply, *args) -> None:
+    """A reply that cannot reach its querier (it timed out, or left) is not the learner's failure."""
+    try:
+        reply(*args)
+    except zenoh.ZError as e:
+        log.debug("reply not sent: %s", e)

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from common import bus, keys
 from common.bus import AliveEvent, ZenohOptions, declare_alive, open_session, put_reliable, watch_alive, zenoh_config, zenoh_options
 from services.router import DEFAULT_CONFIG, router_command
-from tests.zenoh_helpers import RouterThread, free_port, wait_until
+from zenoh_helpers import RouterThread, free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 RUN = "test-run"
@@ -127,6 +127,26 @@ def test_bad_options_are_refused(tmp_path):
 def test_cli_values_without_a_file_take_the_defaults():
     assert zenoh_options() == ZenohOptions()
     assert zenoh_options(listen=["tcp/127.0.0.1:7000"], mode="peer").listen == ["tcp/127.0.0.1:7000"]
+
+
+def test_shared_typer_flags_build_the_options(tmp_path):
+    app = typer.Typer()
+    got = []
+
+    @app.command()
+    def command(connect: bus.ConnectOption = None, listen: bus.ListenOption = None, mode: bus.ModeOption = None, zenoh_config: bus.ZenohConfigOption = None):
+        got.append(zenoh_options(connect, listen, mode, zenoh_config))
+
+    runner = CliRunner()
+    assert runner.invoke(app, []).exit_code == 0
+    result = runner.invoke(app, ["--connect", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2", "--zenoh-mode", "peer", "--listen", "tcp/127.0.0.1:3"])
+    assert result.exit_code == 0, result.output
+    assert runner.invoke(app, ["--zenoh-config", str(tmp_path / "z.json5")]).exit_code == 0
+    assert got == [
+        ZenohOptions(),
+        ZenohOptions(mode="peer", connect=["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"], listen=["tcp/127.0.0.1:3"]),
+        ZenohOptions(mode=None, connect=[], listen=[], config_file=str(tmp_path / "z.json5")),
+    ]
 
 
 def test_deployed_router_config_is_a_quiet_loopback_router():

@@ -378,3 +378,22 @@ def test_weights_round_trip_into_a_fresh_model_and_bad_ones_are_refused():
     for bad in (data[:-10], b"\x00" * 10, data.replace(b"weights", b"weightz", 1)):
         with pytest.raises(CodecError):
             decode_weights(bad)
+
+
+def test_schedule_and_report_round_trip_and_refusals():
+    from common.codec import ReportMessage, ScheduleMessage, decode_report, decode_schedule, encode_report, encode_schedule
+
+    sched = ScheduleMessage(iteration=2, phase="drive", version=2, minutes=1.5, collect="lbb", k=5, m=5, m_post=5, demo_segment_steps=100)
+    assert decode_schedule(encode_schedule(sched)) == sched
+    with pytest.raises(CodecError, match="phase"):
+        encode_schedule(dataclasses.replace(sched, phase="nap"))
+    with pytest.raises(CodecError, match="version"):
+        encode_schedule(dataclasses.replace(sched, version=-2))
+    report = ReportMessage(actor_id="car-1", iteration=2, phase="drive", segments=7, metrics={"takeovers": 3, "distance": 120.5, "kept/lbb": 40})
+    assert decode_report(encode_report(report)) == report
+    with pytest.raises(CodecError, match="not finite|finite"):
+        encode_report(dataclasses.replace(report, metrics={"distance": float("nan")}))
+    with pytest.raises(CodecError, match="expected a number"):
+        encode_report(dataclasses.replace(report, metrics={"distance": "far"}))
+    with pytest.raises(CodecError):
+        decode_report(encode_schedule(sched))
