@@ -48,7 +48,7 @@ SIDE_MAX_M = 10.0
 # A vehicle counts as "alongside" when its centre is this close along the lane, m.
 ALONGSIDE_M = 10.0
 # How far ahead the lane's curvature is averaged, in seconds of travel.
-CURVATURE_PREVIEW_S = 0.2
+CURVATURE_PREVIEW_S = 0.1
 
 _PER_SCENARIO = {
     # env id, px per metre, target speed m/s, max steering rad, traffic vehicles

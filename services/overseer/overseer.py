@@ -27,7 +27,7 @@ from services.overseer.expert import Expert, ExpertSettings
 class DangerSettings:
     """The danger judgement p_c: predicted lane departure or a short time-to-collision."""
 
-    horizon_s: float = 1.0
+    horizon_s: float = 0.8
     """Look this far ahead for a lane departure, s."""
     departure_margin_m: float = 0.0
     """How far the car's centre may pass the corridor's edge before it counts as a departure, m."""
@@ -37,6 +37,10 @@ class DangerSettings:
     """Danger when the gap to the car ahead is below this, m."""
     side_margin_m: float = 0.5
     """Danger when the car is predicted to come this close to a vehicle alongside, m."""
+    confirm_steps: int = 2
+    """Consecutive dangerous steps before the overseer reacts: one-step glitches of the
+    prediction (a yaw rate one step stale where a bend begins) are not a threat. The
+    reaction delay still counts from the first of them."""
 
 
 @dataclass
@@ -120,6 +124,7 @@ class _Watch:
     takeover: bool = False
     start_at: int | None = None
     safe_steps: int = 0
+    danger_streak: int = 0
 
 
 class Overseer:
@@ -137,12 +142,13 @@ class Overseer:
     def judge(self, vehicle_id: str, episode: int, f: Features) -> Verdict:
         w = self._watch(vehicle_id)
         if episode != w.episode:
-            w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps = episode, -1, False, None, 0
+            w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps, w.danger_streak = episode, -1, False, None, 0, 0
             w.rng = np.random.default_rng([self.settings.seed, zlib.crc32(vehicle_id.encode()), episode])
         if f.step <= w.last_step:
             raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
         w.last_step = f.step
         danger = judge_danger(f, self.settings.danger, self.dt) is not None
+        w.danger_streak = w.danger_streak + 1 if danger else 0
         # Safe enough to hand back: no danger, and no vehicle right alongside.
         safe = not danger and min(f.clear_left, f.clear_right) >= self.settings.handback_clearance_m
         if w.takeover:
@@ -150,8 +156,10 @@ class Overseer:
             if w.safe_steps >= self._hold_steps:
                 w.takeover = False
         else:
-            if danger and w.start_at is None:
-                w.start_at = f.step + self.settings.delay.sample_steps(w.rng, self.dt)
+            confirm = max(1, self.settings.danger.confirm_steps)
+            if w.danger_streak >= confirm and w.start_at is None:
+                first = f.step - confirm + 1
+                w.start_at = max(first + self.settings.delay.sample_steps(w.rng, self.dt), f.step)
             if w.start_at is not None and f.step >= w.start_at:
                 # The step the takeover starts on counts towards the hold if it is safe.
                 w.takeover, w.start_at, w.safe_steps = True, None, int(safe)

@@ -60,9 +60,18 @@ def test_takeover_starts_exactly_the_delay_after_danger_and_holds():
 
 
 def test_zero_delay_takes_over_at_the_dangerous_step():
-    o = Overseer(OverseerSettings(delay=DelaySettings(seconds=0.0), hold_s=0.2, policy_hz=5))
+    o = Overseer(OverseerSettings(danger=DangerSettings(confirm_steps=1), delay=DelaySettings(seconds=0.0), hold_s=0.2, policy_hz=5))
     v = drive(o, "car", dangerous_steps={3})
     assert [t for t, x in enumerate(v) if x.takeover] == [3]
+
+
+def test_a_one_step_glitch_is_ignored_and_confirmation_does_not_add_to_the_delay():
+    settings = OverseerSettings(danger=DangerSettings(confirm_steps=2), delay=DelaySettings(steps=3), hold_s=0.2, policy_hz=5)
+    assert not any(x.takeover for x in drive(Overseer(settings), "car", dangerous_steps={3, 9}))
+    v = drive(Overseer(settings), "car", dangerous_steps={3, 4})
+    assert [t for t, x in enumerate(v) if x.takeover] == [6]  # first danger 3 + delay 3
+    v = drive(Overseer(dataclasses.replace(settings, delay=DelaySettings(steps=0))), "car", dangerous_steps={3, 4})
+    assert [t for t, x in enumerate(v) if x.takeover] == [4]  # confirmed at 4: no earlier
 
 
 def test_seconds_delay_rounds_to_steps_and_jitter_is_seeded():
