@@ -647,6 +647,8 @@ class ScheduleMessage:
     m: int
     m_post: int
     demo_segment_steps: int
+    continuous: bool = False
+    """Async schedule: drive `minutes` at a time, report, and go on, taking weights as they come."""
 
 
 def _schedule_from_body(body: dict) -> ScheduleMessage:
@@ -669,10 +671,11 @@ def _schedule_from_body(body: dict) -> ScheduleMessage:
         m=_int(body["m"], "schedule.m", lo=0, hi=MAX_SEGMENT_STEPS),
         m_post=_int(body["m_post"], "schedule.m_post", lo=0, hi=MAX_SEGMENT_STEPS),
         demo_segment_steps=_int(body["demo_segment_steps"], "schedule.demo_segment_steps", lo=1, hi=MAX_SEGMENT_STEPS),
+        continuous=_bool(body["continuous"], "schedule.continuous"),
     )
 
 
-_SCHEDULE_FIELDS = ("iteration", "phase", "version", "minutes", "collect", "k", "m", "m_post", "demo_segment_steps")
+_SCHEDULE_FIELDS = ("iteration", "phase", "version", "minutes", "collect", "k", "m", "m_post", "demo_segment_steps", "continuous")
 
 
 def encode_schedule(schedule: ScheduleMessage) -> bytes:

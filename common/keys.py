@@ -68,6 +68,16 @@ def learner_weights(run: str) -> str:
     return f"{_root(run)}/learner/weights"
 
 
+def learner_schedule(run: str) -> str:
+    """``lfi/<run>/learner/schedule``: what the actors drive next (sync barrier); a queryable returns the latest."""
+    return f"{_root(run)}/learner/schedule"
+
+
+def learner_report(run: str) -> str:
+    """``lfi/<run>/learner/report``: an actor's account of a phase, as a query payload; the reply is the ack."""
+    return f"{_root(run)}/learner/report"
+
+
 def metrics(run: str, role: str, ident: str) -> str:
     """``lfi/<run>/<role>/<id>/metrics``."""
     return f"{_root(run)}/{validate_name(role, 'role')}/{validate_name(ident, 'id')}/metrics"

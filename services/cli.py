@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import typer
 
-from services.actor.cli import rollout_command
-from services.learner.cli import experiment_command
+from services.actor.cli import actor_command, rollout_command
+from services.learner.cli import experiment_command, learner_command
+from services.overseer.cli import overseer_command
+from services.router import router_command
 
 app = typer.Typer(
     help="Safe robot learning from delayed interventions (LfI with backtracking and hierarchical sub-goal policies).",
@@ -15,6 +17,10 @@ app = typer.Typer(
 )
 app.command("rollout")(rollout_command)
 app.command("experiment")(experiment_command)
+app.command("router")(router_command)
+app.command("learner")(learner_command)
+app.command("overseer")(overseer_command)
+app.command("actor")(actor_command)
 
 
 @app.callback()

@@ -38,7 +38,7 @@ class Policy(Protocol):
 
 
 class OverseerLink(Protocol):
-    def send(self, episode: int, features: Features) -> None: ...
+    def send(self, episode: int, features: Features, demonstrate: bool = False) -> None: ...
 
     def receive(self, episode: int, step: int) -> Verdict: ...
 
@@ -50,8 +50,8 @@ class LocalOverseerLink:
         self.overseer, self.vehicle_id = overseer, vehicle_id
         self._verdict: Verdict | None = None
 
-    def send(self, episode: int, features: Features) -> None:
-        self._verdict = self.overseer.judge(self.vehicle_id, episode, features)
+    def send(self, episode: int, features: Features, demonstrate: bool = False) -> None:
+        self._verdict = self.overseer.judge(self.vehicle_id, episode, features, demonstrate)
 
     def receive(self, episode: int, step: int) -> Verdict:
         v = self._verdict
@@ -72,7 +72,7 @@ class Actor:
         adders: Sequence[Backtracker] = (),
         on_step: Callable[[dict], None] | None = None,
         between_steps: Callable[[], None] | None = None,
-        demonstration_noise: SteeringNoise | None = None,
+        demonstration: SteeringNoise | None = None,
     ):
         self.actor_id = actor_id
         self.env = env
@@ -83,8 +83,9 @@ class Actor:
         """Called after every step with what happened (telemetry for the monitor)."""
         self.between_steps = between_steps
         """Called between steps: where new weights are swapped in, never inside a step."""
-        self.demonstration_noise = demonstration_noise
-        """Perturbs the expert's steering while it drives (labels keep the clean action)."""
+        self.demonstration = demonstration
+        """Set while the expert demonstrates: it drives every step, its steering perturbed
+        by this noise (labels keep its clean action)."""
         self.metrics = MetricsTracker()
 
     def run(self, seconds: float) -> RolloutMetrics:
@@ -105,14 +106,14 @@ class Actor:
         while True:
             if self.between_steps is not None:
                 self.between_steps()
-            self.overseer.send(episode, features)
+            self.overseer.send(episode, features, demonstrate=self.demonstration is not None)
             policy_action = validate_action(self.policy.act(obs))
             verdict = self.overseer.receive(episode, features.step)
             expert_action = None
             if verdict.takeover:
                 action, driver = validate_action(verdict.action), DRIVER_EXPERT
-                if self.demonstration_noise is not None:
-                    expert_action, action = action, validate_action(self.demonstration_noise.apply(action))
+                if self.demonstration is not None:
+                    expert_action, action = action, validate_action(self.demonstration.apply(action))
             else:
                 action, driver = policy_action, DRIVER_POLICY
             step = Step(

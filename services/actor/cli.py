@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from common import bus
+
 
 def rollout_command(
     scenario: Annotated[str, typer.Option(help="highway or racetrack.")] = "racetrack",
@@ -71,3 +73,34 @@ def format_rollout_table(rows: list[dict], scenario: str, policy: str) -> str:
         ]
         lines.append(" | ".join(v.rjust(len(c)) for v, c in zip(values, cols)))
     return head + "\n".join(lines)
+
+
+def actor_command(
+    run: Annotated[str, typer.Option(help="Run name: the key space lfi/<run> and the folder runs/<run>.")] = "default",
+    actor_id: Annotated[str, typer.Option("--id", help="This actor's id (unique within the run).")] = "car-0",
+    seed: Annotated[int, typer.Option(help="World seed of this actor (give each actor its own).")] = 0,
+    scenario: Annotated[str, typer.Option(help="highway or racetrack.")] = "highway",
+    traffic: Annotated[int | None, typer.Option(help="Other vehicles (default: highway 20, racetrack 0).")] = None,
+    policy: Annotated[str, typer.Option(help="Policy kind of the run's weights: branched or subgoal.")] = "subgoal",
+    runs_dir: Annotated[str, typer.Option(help="Where runs/<run>/spool/<id> (unacknowledged segments) lives.")] = "runs",
+    connect: bus.ConnectOption = None,
+    listen: bus.ListenOption = None,
+    mode: bus.ModeOption = None,
+    zenoh_config: bus.ZenohConfigOption = None,
+):
+    """One vehicle: drives the phases the learner schedules, under the overseer, and ships its segments."""
+    from common.logs import setup_logging
+    from common.process import stop_on_signals
+
+    setup_logging("actor", actor_id)
+    from services.actor.highway import WorldSettings
+    from services.actor.service import ActorService, ActorServiceSettings
+
+    stop = stop_on_signals()
+    settings = ActorServiceSettings(
+        run=run, actor_id=actor_id, seed=seed, policy=policy,
+        world=WorldSettings(scenario=scenario, traffic=traffic),
+        spool_dir=f"{runs_dir}/{run}/spool/{actor_id}",
+    )
+    with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:
+        ActorService(session, settings).run(stop)

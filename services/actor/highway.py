@@ -25,8 +25,12 @@ import os
 from collections import deque
 from dataclasses import dataclass
 
-import gymnasium as gym
-import highway_env  # noqa: F401  (registers the highway-env scenarios with gymnasium)
+# SDL (under pygame, under highway-env) otherwise turns SIGINT/SIGTERM into a quit
+# event nobody reads, and the process ignores TERM.
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+
+import gymnasium as gym  # noqa: E402
+import highway_env  # noqa: E402, F401  (registers the highway-env scenarios with gymnasium)
 import numpy as np
 
 from common.driving import (

@@ -6,6 +6,8 @@ from typing import Annotated
 
 import typer
 
+from common import bus
+
 
 def experiment_command(
     policy: Annotated[str, typer.Option(help="Policy: branched (Codevilla et al.) or subgoal (the paper's hierarchy).")] = "subgoal",
@@ -62,3 +64,60 @@ def experiment_command(
         raise typer.Exit(2) from e
     typer.echo(format_summary(lines))
     typer.echo(f"results: {settings.run_dir}/metrics.jsonl")
+
+
+def learner_command(
+    run: Annotated[str, typer.Option(help="Run name: the key space lfi/<run> and the folder runs/<run>.")] = "default",
+    schedule: Annotated[str, typer.Option(help="sync (the paper's iteration barrier) or async.")] = "sync",
+    policy: Annotated[str, typer.Option(help="branched or subgoal.")] = "subgoal",
+    collect: Annotated[str, typer.Option(help="Collection mode after iteration 0: demo, col or lbb.")] = "lbb",
+    k: Annotated[int, typer.Option(help="Sub-goal horizon k, steps.")] = 5,
+    iterations: Annotated[int, typer.Option(help="Iterations, counting iteration 0.")] = 4,
+    minutes_per_iteration: Annotated[float, typer.Option(help="Simulated minutes each actor drives per iteration.")] = 2.0,
+    bc_minutes: Annotated[float, typer.Option(help="Simulated minutes each actor demonstrates at iteration 0.")] = 5.0,
+    seed: Annotated[int, typer.Option(help="Seed of sampling and initial weights.")] = 0,
+    scenario: Annotated[str, typer.Option(help="Scenario of the actors (sets the frame shape and the saved config).")] = "highway",
+    m: Annotated[int, typer.Option(help="M: steps backtracked before each takeover (lbb).")] = 5,
+    bc_steps: Annotated[int, typer.Option(help="Gradient steps of iteration 0.")] = 600,
+    train_steps: Annotated[int, typer.Option(help="Gradient steps after each later iteration.")] = 300,
+    publish_every: Annotated[int, typer.Option(help="Async: gradient steps between published versions.")] = 200,
+    min_actors: Annotated[int, typer.Option(help="Actors that must be alive before the first phase.")] = 1,
+    phase_timeout: Annotated[float, typer.Option(help="Drop an actor that has not reported this long into a phase, s.")] = 900.0,
+    threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 2,
+    runs_dir: Annotated[str, typer.Option(help="Where runs are written.")] = "runs",
+    resume: Annotated[bool, typer.Option(help="Continue the run in runs/<run>.")] = False,
+    connect: bus.ConnectOption = None,
+    listen: bus.ListenOption = None,
+    mode: bus.ModeOption = None,
+    zenoh_config: bus.ZenohConfigOption = None,
+):
+    """Ingest segments exactly once, run the iteration schedule, train, and publish weights."""
+    from common.logs import setup_logging
+    from common.process import stop_on_signals
+
+    setup_logging("learner", "main")
+    from services.actor.backtracker import BacktrackSettings
+    from services.actor.highway import WorldSettings
+    from services.learner.experiment import ExperimentSettings, format_summary
+    from services.learner.learner import LearnerSettings
+    from services.learner.service import LearnerService, LearnerServiceSettings
+
+    stop = stop_on_signals()
+    experiment = ExperimentSettings(
+        run=run, runs_dir=runs_dir, policy=policy, collect=collect, k=k, iterations=iterations,
+        minutes_per_iteration=minutes_per_iteration, bc_minutes=bc_minutes, seed=seed,
+        world=WorldSettings(scenario=scenario), backtrack=BacktrackSettings(m=m),
+        learner=LearnerSettings(bc_steps=bc_steps, steps_per_iteration=train_steps, threads=threads),
+    )
+    settings = LearnerServiceSettings(
+        experiment=experiment, schedule=schedule, min_actors=min_actors, phase_timeout_s=phase_timeout, publish_every=publish_every, resume=resume
+    )
+    with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:
+        try:
+            service = LearnerService(session, settings)
+        except FileExistsError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from e
+        service.stop = stop
+        lines = service.run()
+    typer.echo(format_summary(lines))

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.metrics import RolloutMetrics
+from common.seeding import demonstration_seed, iteration_seed
 from services.actor.actor import Actor, LocalOverseerLink
 from services.actor.backtracker import BacktrackSettings, Backtracker
 from services.actor.highway import DrivingEnv, WorldSettings
@@ -40,7 +41,6 @@ from services.overseer.overseer import Overseer, OverseerSettings
 log = logging.getLogger(__name__)
 
 ACTOR_ID = "car-0"
-EPISODES_PER_ITERATION = 100_000
 
 
 @dataclass
@@ -123,10 +123,10 @@ def behaviour_cloning(s: ExperimentSettings, learner: Learner) -> None:
         s,
         learner,
         ZeroPolicy(),
-        seed=s.seed,
+        seed=demonstration_seed(s.seed),
         minutes=s.bc_minutes,
         backtrack=demo,
-        overseer=dataclasses.replace(s.overseer, demonstrate=True),
+        overseer=s.overseer,
         noise=SteeringNoise(s.noise, seed=s.seed),
     )
     log.info(
@@ -182,17 +182,11 @@ def iteration_line(iteration: int, version: int, metrics: RolloutMetrics, frames
     }
 
 
-def iteration_seed(seed: int, iteration: int) -> int:
-    """First episode seed of an iteration's drive; ranges are 100,000 episodes apart so
-    episode ids (and with them segment ids) never repeat within a run."""
-    return seed + EPISODES_PER_ITERATION * (iteration + 1)
-
-
 def drive(s, learner, policy, seed, minutes, backtrack, overseer, noise=None) -> RolloutMetrics:
     """One actor drives `minutes` under the overseer; every segment goes straight into the learner."""
     env = DrivingEnv(dataclasses.replace(s.world, seed=seed))
     adder = Backtracker(backtrack, sink=learner.add, actor_id=ACTOR_ID)
-    actor = Actor(ACTOR_ID, env, policy, LocalOverseerLink(Overseer(overseer), ACTOR_ID), [adder], demonstration_noise=noise)
+    actor = Actor(ACTOR_ID, env, policy, LocalOverseerLink(Overseer(overseer), ACTOR_ID), [adder], demonstration=noise)
     try:
         return actor.run(minutes * 60.0)
     finally:

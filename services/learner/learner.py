@@ -119,11 +119,19 @@ class Learner:
         self.gradient_steps += 1
         return terms
 
-    def train(self, steps: int, progress_every: int = 200) -> dict[str, float]:
-        """`steps` gradient steps; returns the mean of each loss term, plus samples/s."""
+    def on_stored(self, segment: Segment, added: bool) -> None:
+        """A segment reached the store another way (the bus's ingest server): sample it from the next step on."""
+        self._sampler_stale |= added
+
+    def train(self, steps: int, progress_every: int = 200, between_steps=None) -> dict[str, float]:
+        """`steps` gradient steps; returns the mean of each loss term, plus samples/s.
+
+        `between_steps` is called before each step (a service answers the bus there)."""
         sums: dict[str, float] = {}
         start = time.perf_counter()
         for i in range(1, steps + 1):
+            if between_steps is not None:
+                between_steps()
             for name, value in self.step().items():
                 sums[name] = sums.get(name, 0.0) + value
             if progress_every and (i % progress_every == 0 or i == steps):

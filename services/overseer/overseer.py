@@ -77,8 +77,6 @@ class OverseerSettings:
     policy_hz: float = 5.0
     """Step rate of the vehicles watched (converts seconds to steps)."""
     seed: int = 0
-    demonstrate: bool = False
-    """The expert drives every step (the behaviour-cloning demonstrations of iteration 0)."""
 
 
 def judge_danger(f: Features, s: DangerSettings, dt: float) -> str | None:
@@ -139,7 +137,9 @@ class Overseer:
     def dt(self) -> float:
         return 1.0 / self.settings.policy_hz
 
-    def judge(self, vehicle_id: str, episode: int, f: Features) -> Verdict:
+    def judge(self, vehicle_id: str, episode: int, f: Features, demonstrate: bool = False) -> Verdict:
+        """The verdict for step `f.step`; with `demonstrate` the expert drives it whatever the danger
+        (iteration 0's demonstrations), while the takeover logic runs on as usual."""
         w = self._watch(vehicle_id)
         if episode != w.episode:
             w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps, w.danger_streak = episode, -1, False, None, 0, 0
@@ -163,7 +163,7 @@ class Overseer:
             if w.start_at is not None and f.step >= w.start_at:
                 # The step the takeover starts on counts towards the hold if it is safe.
                 w.takeover, w.start_at, w.safe_steps = True, None, int(safe)
-        takeover = w.takeover or self.settings.demonstrate
+        takeover = w.takeover or demonstrate
         action = self.expert.act(f) if takeover else None
         return Verdict(episode=episode, step=f.step, takeover=takeover, danger=danger, action=action)
 

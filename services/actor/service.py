@@ -1,0 +1,371 @@
+"""The actor on the bus (`lfi actor`): one vehicle driving the phases the learner schedules.
+
+The pure `Actor` loop drives; this module connects it to the bus:
+
+- `BusOverseerLink` publishes each step's state on ``actor/<id>/state`` and waits for
+  the verdict for that very step on ``overseer/<id>/command`` (lockstep: simulators
+  only step once the overseer has spoken; with no overseer alive the car does not
+  drive, and says so).
+- `WeightSubscriber` (Acme's variable client) keeps the newest weights that arrived on
+  ``learner/weights`` and asks the learner's queryable for the latest at start, so a
+  late or restarted actor drives the current policy; `update(policy)` swaps them in
+  between steps, never inside one, and refuses weights that do not fit the model.
+- `SegmentShipper` spools every segment to disk and delivers it to the learner until
+  acknowledged; a phase's report goes out only once its segments are all acknowledged.
+- `ScheduleFollower` reads ``learner/schedule``: which phase to drive (the experts'
+  demonstrations, or version i under oversight), for how long, with which collection
+  mode. In the sync schedule the actor drives each phase once and waits for the next;
+  in the async schedule it keeps driving, swapping in weights as they come.
+
+Seeds follow the in-process experiment exactly (demonstration: the actor's seed;
+iteration i: `iteration_seed(seed, i)`), so one actor on the bus collects what
+`lfi experiment` collects in one process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from common import keys
+from common.bus import declare_alive, put_reliable
+from common.codec import (
+    CodecError,
+    ReportMessage,
+    ScheduleMessage,
+    decode_ack,
+    decode_schedule,
+    decode_verdict,
+    decode_weights,
+    encode_report,
+    encode_state,
+)
+from common.driving import Features, Verdict
+from common.models import ModelSettings
+from common.seeding import demonstration_seed, iteration_seed
+from common.weights import WeightsError
+from services.actor.actor import Actor
+from services.actor.backtracker import BacktrackSettings, Backtracker
+from services.actor.highway import DrivingEnv, WorldSettings
+from services.actor.noise import NoiseSettings, SteeringNoise
+from services.actor.policies import LearnedPolicy, ZeroPolicy
+from services.actor.shipper import SegmentShipper
+
+log = logging.getLogger(__name__)
+
+
+CONTINUOUS_SEEDS = 1_000_000
+"""Async chunks take iteration-seed indices from here on, clear of any sync iteration's."""
+
+
+class Stopped(Exception):
+    """The service was asked to stop while waiting."""
+
+
+@dataclass
+class ActorServiceSettings:
+    """One actor process."""
+
+    run: str = "default"
+    actor_id: str = "car-0"
+    seed: int = 0
+    """The actor's world seed (give each actor its own)."""
+    world: WorldSettings = field(default_factory=WorldSettings)
+    noise: NoiseSettings = field(default_factory=NoiseSettings)
+    policy: str = "subgoal"
+    """Policy kind of the run's weights (the weights message says it too; a mismatch is refused)."""
+    spool_dir: str | None = None
+    """Where unacknowledged segments wait (default runs/<run>/spool/<actor_id>)."""
+    verdict_wait_log_s: float = 2.0
+    """Say that the car is waiting for an overseer after this long without a verdict."""
+
+
+class BusOverseerLink:
+    """The overseer at the other end of the bus; see the module docstring."""
+
+    def __init__(self, session: zenoh.Session, run: str, actor_id: str, stop: threading.Event, wait_log_s: float = 2.0):
+        self.session, self.actor_id, self.stop, self.wait_log_s = session, actor_id, stop, wait_log_s
+        self.state_key = keys.actor_state(run, actor_id)
+        self.policy_version, self.driver = -1, 0
+        self.extra: dict = {}
+        self.dropped = 0
+        self._inbox: queue.Queue = queue.Queue()
+        self._subscriber = session.declare_subscriber(keys.overseer_command(run, actor_id), self._inbox.put)
+
+    def send(self, episode: int, features: Features, demonstrate: bool = False) -> None:
+        extra = dict(self.extra, demonstrate=int(demonstrate))
+        payload = encode_state(self.actor_id, episode, features, extra, policy_version=self.policy_version, driver=self.driver)
+        put_reliable(self.session, self.state_key, payload, express=True)
+
+    def receive(self, episode: int, step: int) -> Verdict:
+        waited, said = 0.0, False
+        while True:
+            try:
+                sample = self._inbox.get(timeout=0.05)
+            except queue.Empty:
+                if self.stop.is_set():
+                    raise Stopped from None
+                waited += 0.05
+                if waited >= self.wait_log_s and not said:
+                    log.warning("no verdict for episode %d step %d after %.0f s: is an overseer running? The car waits.", episode, step, waited)
+                    said = True
+                continue
+            try:
+                actor_id, verdict = decode_verdict(sample.payload.to_bytes())
+            except CodecError as e:
+                self.dropped += 1
+                log.warning("dropped a verdict on %s: %s", sample.key_expr, e)
+                continue
+            if actor_id != self.actor_id:
+                self.dropped += 1
+                log.warning("dropped a verdict for %s on my key", actor_id)
+                continue
+            if (verdict.episode, verdict.step) == (episode, step):
+                if said:
+                    log.info("the overseer answers again")
+                self.driver = int(verdict.takeover)
+                return verdict
+            # a verdict for an earlier step (e.g. a second overseer, or a resend): not ours now
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class WeightSubscriber:
+    """Keeps the newest weights that arrived; `update` swaps them into a policy between steps."""
+
+    def __init__(self, session: zenoh.Session, run: str, policy_kind: str):
+        self.session, self.key, self.policy_kind = session, keys.learner_weights(run), policy_kind
+        self._lock = threading.Lock()
+        self._pending: bytes | None = None
+        self.refused = 0
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._lock:  # only the newest matters: a ring of one
+            self._pending = sample.payload.to_bytes()
+
+    def fetch_latest(self, timeout: float = 2.0) -> bool:
+        """Ask the learner for the current weights (late joiners); True if an answer came."""
+        got = False
+        for reply in self.session.get(self.key, timeout=timeout):
+            if reply.ok is not None:
+                self._on_sample(reply.ok)
+                got = True
+        return got
+
+    def update(self, policy: LearnedPolicy) -> bool:
+        """Load the pending weights if they are newer; True if the policy changed."""
+        with self._lock:
+            data, self._pending = self._pending, None
+        if data is None:
+            return False
+        try:
+            msg = decode_weights(data)
+            if msg.policy != self.policy_kind:
+                raise WeightsError(f"weights are for a {msg.policy} policy, this actor drives {self.policy_kind}")
+            if msg.version <= policy.version:
+                return False
+            policy.update(msg.payload)
+        except (CodecError, WeightsError) as e:
+            self.refused += 1
+            log.error("refused weights: %s; driving on with version %d", e, policy.version)
+            return False
+        log.info("now driving version %d", policy.version)
+        return True
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class ScheduleFollower:
+    """The learner's latest schedule: subscribed, and asked for at start."""
+
+    def __init__(self, session: zenoh.Session, run: str):
+        self.session, self.key = session, keys.learner_schedule(run)
+        self._latest: ScheduleMessage | None = None
+        self._changed = threading.Condition()
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            schedule = decode_schedule(sample.payload.to_bytes())
+        except CodecError as e:
+            log.warning("dropped a schedule on %s: %s", self.key, e)
+            return
+        with self._changed:
+            self._latest = schedule
+            self._changed.notify_all()
+
+    @property
+    def latest(self) -> ScheduleMessage | None:
+        with self._changed:
+            return self._latest
+
+    def next_after(self, done: set, stop: threading.Event) -> ScheduleMessage:
+        """Wait for a schedule whose (iteration, phase) is not in `done`."""
+        asked, waited = 0.0, 0.0
+        while not stop.is_set():
+            with self._changed:
+                latest = self._latest
+                if latest is not None and (latest.iteration, latest.phase) not in done:
+                    return latest
+                self._changed.wait(0.1)
+            waited += 0.1
+            if waited - asked >= 1.0:  # no schedule heard yet: ask the learner
+                for reply in self.session.get(self.key, timeout=1.0):
+                    if reply.ok is not None:
+                        self._on_sample(reply.ok)
+                asked = waited
+            if waited >= 5.0 and latest is None:
+                log.info("waiting for the learner's schedule on %s", self.key)
+                waited, asked = 0.0, 0.0
+        raise Stopped
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class ActorService:
+    def __init__(self, session: zenoh.Session, settings: ActorServiceSettings):
+        self.session, self.settings = session, settings
+        s = settings
+        keys.validate_name(s.actor_id, "actor id")
+        self.world = s.world.resolved()
+        self.model_settings = ModelSettings(
+            policy=s.policy,
+            frame_stack=self.world.frame_stack,
+            frame_size=self.world.frame_size,
+        )
+        spool = Path(s.spool_dir) if s.spool_dir else Path("runs") / s.run / "spool" / s.actor_id
+        self._token = declare_alive(session, s.run, "actor", s.actor_id)
+        self.stop = threading.Event()
+        self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.verdict_wait_log_s)
+        self.weights = WeightSubscriber(session, s.run, s.policy)
+        self.schedule = ScheduleFollower(session, s.run)
+        self.shipper = SegmentShipper(session, s.run, spool)
+        self.policy = LearnedPolicy(self.model_settings)
+        self.segments_cut = 0
+        log.info("actor %s on %s (seed %d), spool %s", s.actor_id, self.world.scenario, s.seed, spool)
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Drive what the learner schedules until it says done or `stop` is set."""
+        if stop is not None:
+            threading.Thread(target=lambda: (stop.wait(), self.stop.set()), daemon=True).start()
+        done: set = set()
+        try:
+            self.weights.fetch_latest()
+            while True:
+                schedule = self.schedule.next_after(done, self.stop)
+                if schedule.phase == "done":
+                    log.info("the learner says the run is over")
+                    return
+                if schedule.continuous:
+                    self.drive_continuously(schedule)
+                else:
+                    self.drive_phase(schedule)
+                done.add((schedule.iteration, schedule.phase))
+        except Stopped:
+            log.info("stopping")
+        finally:
+            self.close()
+
+    def drive_continuously(self, schedule: ScheduleMessage) -> None:
+        """Async schedule: drive `minutes` at a time and report, until the schedule changes.
+
+        Chunks draw episode seeds from a range of their own per process start, so a
+        restarted actor never reuses an episode id (its new data would be dropped as
+        duplicates) - async runs are not meant to be reproducible anyway."""
+        incarnation = int(time.time()) % 1_000_000
+        chunk = 0
+        while self.schedule.latest == schedule and not self.stop.is_set():
+            self.drive_phase(dataclasses.replace(schedule, iteration=chunk), seed_index=CONTINUOUS_SEEDS + incarnation * 10_000 + chunk)
+            chunk += 1
+
+    def drive_phase(self, schedule: ScheduleMessage, seed_index: int | None = None) -> None:
+        s = self.settings
+        demonstrating = schedule.phase == "demonstrate"
+        if not demonstrating:
+            self._wait_for_version(schedule.version)
+        if demonstrating:
+            seed = demonstration_seed(s.seed)
+        else:
+            seed = iteration_seed(s.seed, schedule.iteration if seed_index is None else seed_index)
+        backtrack = BacktrackSettings(mode=schedule.collect, m=schedule.m, m_post=schedule.m_post, k=schedule.k, demo_segment_steps=schedule.demo_segment_steps)
+        cut = 0
+
+        def ship(segment):
+            nonlocal cut
+            self.shipper.ship(segment)
+            cut += 1
+
+        env = DrivingEnv(dataclasses.replace(self.world, seed=seed))
+        policy = ZeroPolicy() if demonstrating else self.policy
+        actor = Actor(
+            s.actor_id,
+            env,
+            policy,
+            self.link,
+            [Backtracker(backtrack, ship, s.actor_id)],
+            between_steps=None if demonstrating else self._between_steps,
+            demonstration=SteeringNoise(s.noise, seed=s.seed) if demonstrating else None,
+        )
+        log.info("iteration %d: %s for %.1f simulated minutes (seed %d)", schedule.iteration, schedule.phase, schedule.minutes, seed)
+        self.link.policy_version = policy.version
+        try:
+            metrics = actor.run(schedule.minutes * 60.0)
+        finally:
+            env.close()
+        while not self.shipper.wait_empty(timeout=1.0):
+            if self.stop.is_set():
+                raise Stopped
+            log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+        values = {k: v for k, v in metrics.to_dict().items() if k != "kept"}
+        self.report(ReportMessage(actor_id=s.actor_id, iteration=schedule.iteration, phase=schedule.phase, segments=cut, metrics=values))
+
+    def report(self, report: ReportMessage) -> None:
+        """Deliver a phase report to the learner, retrying until it is acknowledged."""
+        key, payload, delay = keys.learner_report(self.settings.run), encode_report(report), 0.1
+        while not self.stop.is_set():
+            for reply in self.session.get(key, payload=payload, timeout=5.0):
+                if reply.ok is not None:
+                    try:
+                        decode_ack(reply.ok.payload.to_bytes())
+                        log.info("iteration %d: reported %s (%d segments)", report.iteration, report.phase, report.segments)
+                        return
+                    except CodecError as e:
+                        log.warning("bad report ack: %s", e)
+            time.sleep(delay)
+            delay = min(2 * delay, 5.0)
+        raise Stopped
+
+    def close(self) -> None:
+        for part in (self.shipper, self.link, self.weights, self.schedule):
+            part.close()
+        self._token.undeclare()
+
+    def _between_steps(self) -> None:
+        if self.weights.update(self.policy):
+            self.link.policy_version = self.policy.version
+
+    def _wait_for_version(self, version: int) -> None:
+        asked = 0.0
+        while True:
+            self._between_steps()
+            if self.policy.version >= version:
+                break
+            if self.stop.wait(0.05):
+                raise Stopped
+            if time.monotonic() - asked > 2.0:  # the put may have gone by before we listened
+                log.info("waiting for weights version %d (have %d)", version, self.policy.version)
+                self.weights.fetch_latest()
+                asked = time.monotonic()
+        self.link.policy_version = self.policy.version
+

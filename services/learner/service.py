@@ -1,0 +1,344 @@
+"""The learner on the bus (`lfi learner`): ingests segments, runs the schedule, publishes weights.
+
+It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
+`Learner`, and answers four keys:
+
+- ``learner/ingest`` (query): a segment; the reply is the acknowledgement, sent after
+  the segment is durable (`IngestServer`); duplicates are acknowledged, stored once.
+- ``learner/weights``: every new version is put here, and a queryable returns the
+  latest (late joiners, restarted actors).
+- ``learner/schedule``: what the actors drive next, put on every change and returned
+  by a queryable.
+- ``learner/report`` (query): an actor's account of a phase, sent once all its
+  segments are acknowledged; the reply acknowledges it.
+
+Two schedules. ``sync`` is the paper's protocol: every live actor demonstrates
+(iteration 0), then drives iteration i with version i; the learner waits for each live
+actor's report — an actor that dies is dropped from the barrier with a log line, and
+so is one that has not reported within the phase timeout — then trains and publishes
+version i + 1. ``async``: after the demonstrations, actors drive continuously and take
+weights as they come; the learner trains continuously and publishes every
+``publish_every`` gradient steps, writing a metrics line per version.
+
+Either way it writes the same ``runs/<run>/metrics.jsonl`` and ``config.json`` as
+`lfi experiment`, built from the actors' reports, and reports policy lag (versions
+between the learner and the weights that drove each stored segment).
+
+All Zenoh callbacks only enqueue; everything is answered from the service's loop,
+also between gradient steps while training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from common import keys
+from common.bus import declare_alive, put_reliable, watch_alive
+from common.codec import (
+    CodecError,
+    ReportMessage,
+    ScheduleMessage,
+    decode_report,
+    encode_ack,
+    encode_metrics,
+    encode_schedule,
+    encode_weights,
+)
+from common.metrics import RolloutMetrics
+from common.segment import Segment
+from common.weights import fingerprint
+from services.learner.dataset import SegmentStore
+from services.learner.experiment import (
+    ExperimentSettings,
+    append_metrics,
+    iteration_line,
+    read_metrics,
+    store_frames,
+    write_config,
+)
+from services.learner.ingest import IngestServer
+from services.learner.learner import Learner
+
+log = logging.getLogger(__name__)
+
+SCHEDULES = ("sync", "async")
+
+
+class Stopped(Exception):
+    """The service was asked to stop."""
+
+
+@dataclass
+class LearnerServiceSettings:
+    """The learner process: the experiment's protocol settings plus how to run it on the bus."""
+
+    experiment: ExperimentSettings = field(default_factory=ExperimentSettings)
+    schedule: str = "sync"
+    """sync (the paper's iteration barrier) or async (actors and learner never wait for each other)."""
+    min_actors: int = 1
+    """Actors that must be alive before the first phase starts."""
+    phase_timeout_s: float = 900.0
+    """An actor that has not reported this long after a phase began is dropped from it."""
+    publish_every: int = 200
+    """Async: gradient steps between published versions."""
+    resume: bool = False
+    """Continue the run found in runs/<run> instead of refusing to overwrite it."""
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+
+
+class LearnerService:
+    def __init__(self, session: zenoh.Session, settings: LearnerServiceSettings):
+        self.session, self.settings = session, settings
+        self.s = settings.experiment.resolved()
+        self.run_name = keys.validate_name(self.s.run, "run")
+        self.run_dir = self.s.run_dir
+        metrics_path = self.run_dir / "metrics.jsonl"
+        if metrics_path.exists() and not settings.resume:
+            raise FileExistsError(f"{self.run_dir} already holds a run; resume it or choose another run name")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_config(self.run_dir / "config.json", self.s)
+        self.metrics_path = metrics_path
+        self.store = SegmentStore(self.run_dir / "dataset")
+        self.learner = Learner(self.s.learner, self.store)
+        if settings.resume:
+            self.learner.restore(self.run_dir / "checkpoints")
+        self.stop = threading.Event()
+        self._token = declare_alive(session, self.run_name, "learner", "main")
+        self.ingest = IngestServer(session, self.run_name)
+        self._weights_key, self._schedule_key = keys.learner_weights(self.run_name), keys.learner_schedule(self.run_name)
+        self._weights_q = session.declare_queryable(self._weights_key, zenoh.handlers.FifoChannel(64), complete=True)
+        self._schedule_q = session.declare_queryable(self._schedule_key, zenoh.handlers.FifoChannel(64), complete=True)
+        self._report_q = session.declare_queryable(keys.learner_report(self.run_name), zenoh.handlers.FifoChannel(64), complete=True)
+        self._alive = watch_alive(session, self.run_name)
+        self.actors: set[str] = set()
+        self.reports: list[ReportMessage] = []
+        self.weights_bytes: bytes | None = None
+        self.schedule_msg: ScheduleMessage | None = None
+        self.lags: list[int] = []
+        self.dropped_reports = 0
+        self._last_metrics = 0.0
+        log.info("learner for run %s (%s schedule, %s policy, %s collection) in %s", self.run_name, settings.schedule, self.s.policy, self.s.collect, self.run_dir)
+
+    # -- the bus ------------------------------------------------------------------------
+    def pump(self, timeout: float = 0.0) -> None:
+        """Answer everything waiting: segments, weight and schedule queries, reports, liveliness."""
+        self.ingest.serve_pending(self.store, self._on_segment, timeout=timeout)
+        for q, answer in ((self._weights_q, self.weights_bytes), (self._schedule_q, None)):
+            while (query := q.try_recv()) is not None:
+                with query:
+                    data = answer if q is self._weights_q else (encode_schedule(self.schedule_msg) if self.schedule_msg else None)
+                    if data is None:
+                        query.reply_err(b"nothing published yet")
+                    else:
+                        query.reply(query.key_expr, data)
+        while (query := self._report_q.try_recv()) is not None:
+            with query:
+                self._answer_report(query)
+        for event in self._alive.poll():
+            if event.role != "actor":
+                continue
+            if event.alive and event.ident not in self.actors:
+                log.info("actor %s joined", event.ident)
+                self.actors.add(event.ident)
+            elif not event.alive and event.ident in self.actors:
+                log.warning("actor %s is gone (its liveliness token vanished)", event.ident)
+                self.actors.discard(event.ident)
+        if time.monotonic() - self._last_metrics > 2.0:
+            self._publish_metrics()
+        if self.stop.is_set():
+            raise Stopped
+
+    def _on_segment(self, segment: Segment, added: bool) -> None:
+        self.learner.on_stored(segment, added)
+        if added:
+            self.lags.append(max(self.learner.version, 0) - segment.version)
+
+    def _answer_report(self, query: zenoh.Query) -> None:
+        payload = query.payload
+        try:
+            if payload is None:
+                raise CodecError("report without payload")
+            report = decode_report(payload.to_bytes())
+        except CodecError as e:
+            self.dropped_reports += 1
+            log.warning("dropped a report on %s: %s", query.key_expr, e)
+            query.reply_err(str(e)[:500].encode())
+            return
+        self.reports.append(report)
+        query.reply(query.key_expr, encode_ack(f"report/{report.actor_id}/{report.iteration}/{report.phase}", stored=True, duplicate=False))
+
+    def publish_weights(self) -> None:
+        payload = self.learner.weights()
+        self.weights_bytes = encode_weights(payload, self.s.policy, fingerprint(self.learner.model))
+        put_reliable(self.session, self._weights_key, self.weights_bytes)
+        log.info("published version %d (%.1f MB)", self.learner.version, len(self.weights_bytes) / 1e6)
+
+    def publish_schedule(self, iteration: int, phase: str, version: int, minutes: float, collect: str, continuous: bool = False) -> None:
+        b = self.s.backtrack
+        self.schedule_msg = ScheduleMessage(
+            iteration=iteration, phase=phase, version=version, minutes=minutes, collect=collect,
+            k=b.k, m=b.m, m_post=b.post, demo_segment_steps=b.demo_segment_steps, continuous=continuous,
+        )
+        put_reliable(self.session, self._schedule_key, encode_schedule(self.schedule_msg))
+        log.info("schedule: iteration %d, %s (version %d, %.1f min, %s)", iteration, phase, version, minutes, collect)
+
+    # -- the schedules ------------------------------------------------------------------
+    def run(self) -> list[dict]:
+        try:
+            if self.learner.version >= 0:
+                self.publish_weights()
+            self._wait_for_actors()
+            if self.learner.version < 0:
+                self.phase(0, "demonstrate", -1, self.s.bc_minutes, "demo")
+                self.train(self.s.learner.bc_steps)
+            lines = self.run_sync() if self.settings.schedule == "sync" else self.run_async()
+            self.publish_schedule(len(lines), "done", self.learner.version, 0.0, self.s.collect)
+            linger = time.monotonic() + 2.0  # let the actors hear "done"
+            while time.monotonic() < linger:
+                self.pump(timeout=0.05)
+            return lines
+        except Stopped:
+            log.info("stopping")
+            return read_metrics(self.metrics_path)
+        finally:
+            self.close()
+
+    def run_sync(self) -> list[dict]:
+        lines = read_metrics(self.metrics_path)
+        for iteration in range(len(lines), self.s.iterations):
+            if self.learner.version < iteration:
+                self.train(self.s.learner.steps_per_iteration)
+            start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
+            self.lags = []
+            reports = self.phase(iteration, "drive", iteration, self.s.minutes_per_iteration, self.s.collect)
+            line = self._line(iteration, reports, frames, segments, time.perf_counter() - start)
+            append_metrics(self.metrics_path, line)
+            lines.append(line)
+            log.info("iteration %d: %.1f m without intervention (%d actors)", iteration, line["distance_without_intervention"], line["actors"])
+        return lines
+
+    def run_async(self) -> list[dict]:
+        lines = read_metrics(self.metrics_path)
+        self.reports, self.lags = [], []
+        self.publish_schedule(len(lines), "drive", self.learner.version, self.s.minutes_per_iteration, self.s.collect, continuous=True)
+        start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
+        while len(lines) < self.s.iterations:
+            self.pump(timeout=0.01)
+            if not self.reports:
+                continue
+            version = self.learner.version
+            reports, self.reports = self.reports, []
+            line = self._line(len(lines), reports, frames, segments, time.perf_counter() - start, version=version)
+            append_metrics(self.metrics_path, line)
+            lines.append(line)
+            start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
+            if len(lines) < self.s.iterations:
+                self.train(self.settings.publish_every)
+        return lines
+
+    def phase(self, iteration: int, phase: str, version: int, minutes: float, collect: str) -> list[ReportMessage]:
+        """Schedule a phase and wait for every live actor's report of it (the sync barrier)."""
+        self.publish_schedule(iteration, phase, version, minutes, collect)
+        expected = set(self.actors)
+        got: dict[str, ReportMessage] = {}
+        deadline = time.monotonic() + self.settings.phase_timeout_s
+        said = time.monotonic()
+        while True:
+            self.pump(timeout=0.05)
+            for report in self.reports:
+                if (report.iteration, report.phase) == (iteration, phase):
+                    got[report.actor_id] = report
+                    expected.add(report.actor_id)
+                else:
+                    log.info("ignoring a late report of iteration %d %s from %s", report.iteration, report.phase, report.actor_id)
+            self.reports = []
+            expected |= self.actors  # a newcomer sees the schedule and drives this phase too
+            for gone in expected - self.actors - got.keys():
+                log.warning("dropping actor %s from iteration %d (%s): it died before reporting", gone, iteration, phase)
+                expected.discard(gone)
+            if got and expected <= got.keys():
+                return list(got.values())
+            if time.monotonic() > deadline and got:
+                for late in expected - got.keys():
+                    log.warning("dropping actor %s from iteration %d (%s): no report after %.0f s", late, iteration, phase, self.settings.phase_timeout_s)
+                return list(got.values())
+            if not expected and time.monotonic() - said > 5.0:
+                log.warning("iteration %d (%s): no actor alive; waiting for one", iteration, phase)
+                said = time.monotonic()
+
+    def train(self, steps: int) -> None:
+        log.info("training %d steps on %d frames for version %d", steps, store_frames(self.learner), self.learner.version + 1)
+        self.learner.train(steps, between_steps=lambda: self.pump())
+        self.learner.publish()
+        self.learner.save(self.run_dir / "checkpoints")
+        self.publish_weights()
+
+    def close(self) -> None:
+        self.ingest.close()
+        for q in (self._weights_q, self._schedule_q, self._report_q):
+            q.undeclare()
+        self._alive.close()
+        self._token.undeclare()
+        self.store.close()
+
+    # -- internals ---------------------------------------------------------------------
+    def _wait_for_actors(self) -> None:
+        said = 0.0
+        while len(self.actors) < self.settings.min_actors:
+            self.pump(timeout=0.05)
+            if time.monotonic() - said > 5.0:
+                log.info("waiting for %d actor(s) (have %d)", self.settings.min_actors, len(self.actors))
+                said = time.monotonic()
+
+    def _line(self, iteration, reports, frames_before, segments_before, drive_s, version=None) -> dict:
+        metrics = RolloutMetrics()
+        for report in sorted(reports, key=lambda r: r.actor_id):
+            metrics = metrics.merged(RolloutMetrics(**{k: v for k, v in report.metrics.items() if k in _ROLLOUT_FIELDS}))
+        line = iteration_line(
+            iteration,
+            iteration if version is None else version,
+            metrics,
+            store_frames(self.learner) - frames_before,
+            len(self.store) - segments_before,
+            self.learner,
+            drive_s,
+        )
+        line["actors"] = len(reports)
+        line["policy_lag"] = _lag_stats(self.lags)
+        return line
+
+    def _publish_metrics(self) -> None:
+        self._last_metrics = time.monotonic()
+        c = self.ingest.counters
+        values = {
+            "learner/version": self.learner.version,
+            "learner/gradient_steps": self.learner.gradient_steps,
+            "data/segments": len(self.store),
+            "data/frames": store_frames(self.learner),
+            "ingest/received": c.received,
+            "ingest/stored": c.stored,
+            "ingest/duplicates": c.duplicates,
+            "ingest/rejected": c.rejected,
+            "actors/alive": len(self.actors),
+            **{f"losses/{k}": v for k, v in self.learner.last_terms.items()},
+            **{f"lag/{k}": v for k, v in _lag_stats(self.lags).items()},
+        }
+        put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
+
+
+_ROLLOUT_FIELDS = {f.name for f in dataclasses.fields(RolloutMetrics)} - {"kept"}
+
+
+def _lag_stats(lags: list[int]) -> dict:
+    if not lags:
+        return {"min": 0, "mean": 0.0, "max": 0}
+    return {"min": min(lags), "mean": sum(lags) / len(lags), "max": max(lags)}
