@@ -58,6 +58,9 @@ class LearnedPolicy:
 
         from common.models import build_model
 
+        # Batch-1 inference gains nothing from more threads, and extra OpenMP threads
+        # spinning beside a training learner on the same cores slow everyone down.
+        torch.set_num_threads(1)
         # The initial values are overwritten by the weights; drawing them must not move
         # the global torch generator that a learner in the same process trains with.
         with torch.random.fork_rng(devices=[]):

@@ -80,6 +80,7 @@ def learner_command(
     m: Annotated[int, typer.Option(help="M: steps backtracked before each takeover (lbb).")] = 5,
     bc_steps: Annotated[int, typer.Option(help="Gradient steps of iteration 0.")] = 600,
     train_steps: Annotated[int, typer.Option(help="Gradient steps after each later iteration.")] = 300,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 64,
     publish_every: Annotated[int, typer.Option(help="Async: gradient steps between published versions.")] = 200,
     min_actors: Annotated[int, typer.Option(help="Actors that must be alive before the first phase.")] = 1,
     phase_timeout: Annotated[float, typer.Option(help="Drop an actor that has not reported this long into a phase, s.")] = 900.0,
@@ -107,7 +108,7 @@ def learner_command(
         run=run, runs_dir=runs_dir, policy=policy, collect=collect, k=k, iterations=iterations,
         minutes_per_iteration=minutes_per_iteration, bc_minutes=bc_minutes, seed=seed,
         world=WorldSettings(scenario=scenario), backtrack=BacktrackSettings(m=m),
-        learner=LearnerSettings(bc_steps=bc_steps, steps_per_iteration=train_steps, threads=threads),
+        learner=LearnerSettings(bc_steps=bc_steps, steps_per_iteration=train_steps, batch_size=batch_size, threads=threads),
     )
     settings = LearnerServiceSettings(
         experiment=experiment, schedule=schedule, min_actors=min_actors, phase_timeout_s=phase_timeout, publish_every=publish_every, resume=resume

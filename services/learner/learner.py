@@ -127,6 +127,7 @@ class Learner:
         """`steps` gradient steps; returns the mean of each loss term, plus samples/s.
 
         `between_steps` is called before each step (a service answers the bus there)."""
+        torch.set_num_threads(self.settings.threads)  # an actor in this process may have changed it
         sums: dict[str, float] = {}
         start = time.perf_counter()
         for i in range(1, steps + 1):

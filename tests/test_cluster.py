@@ -1,0 +1,164 @@
+"""The actor-learner system as separate processes over a real Zenoh router on loopback."""
+
+import json
+import signal
+import struct
+import time
+
+import zenoh
+
+from cluster_helpers import Cluster
+from common import keys
+from common.bus import open_session
+from common.codec import decode_ack
+from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
+from services.learner.experiment import ExperimentSettings, run_experiment
+from services.learner.learner import LearnerSettings
+
+TIMING = {"drive_s", "train_s", "samples_per_s", "actors", "policy_lag"}
+SEED = 5
+
+
+def learner_args(iterations, minutes=0.25, bc_minutes=0.25, *extra):
+    return [
+        "--scenario", "racetrack", "--policy", "subgoal", "--collect", "lbb", "--k", "3", "--seed", str(SEED),
+        "--iterations", str(iterations), "--minutes-per-iteration", str(minutes), "--bc-minutes", str(bc_minutes),
+        "--bc-steps", "4", "--train-steps", "3", "--batch-size", "8", "--threads", "1", *extra,
+    ]
+
+
+def actor_args(actor_id, seed=SEED):
+    return ["--id", actor_id, "--seed", str(seed), "--scenario", "racetrack", "--policy", "subgoal"]
+
+
+def segments(run_dir):
+    with SegmentStore(run_dir / "dataset") as store:
+        return {seg.segment_id: seg for seg in store.segments()}
+
+
+def records_in_log(run_dir) -> int:
+    """Records physically in the data set's log: a duplicate stored twice would show here."""
+    data, n, pos = (run_dir / "dataset" / LOG_NAME).read_bytes(), 0, 0
+    while pos < len(data):
+        _, length, _ = HEADER.unpack_from(data, pos)
+        pos += HEADER.size + length
+        n += 1
+    return n
+
+
+def metrics_lines(run_dir):
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def stable(lines):
+    return [{k: v for k, v in line.items() if k not in TIMING} for line in lines]
+
+
+def test_one_actor_on_the_bus_builds_the_same_data_set_as_one_process(tmp_path):
+    solo = ExperimentSettings(
+        run="solo", runs_dir=str(tmp_path / "solo"), policy="subgoal", collect="lbb", k=3, iterations=2,
+        minutes_per_iteration=0.25, bc_minutes=0.25, seed=SEED,
+        learner=LearnerSettings(bc_steps=4, steps_per_iteration=3, batch_size=8, threads=1),
+    )
+    expected_lines = run_experiment(solo)
+    expected = segments(tmp_path / "solo" / "solo")
+
+    with Cluster(tmp_path, "bus") as c:
+        c.start("learner", "learner", *learner_args(2))
+        c.start("overseer", "overseer", "--seed", str(SEED))
+        c.start("actor", "actor", *actor_args("car-0"))
+        assert c.wait("learner", 180) == 0, c.log("learner")[-3000:]
+        assert c.wait("actor", 30) == 0
+    run_dir = c.runs_dir / "bus"
+    got = segments(run_dir)
+    assert sorted(got) == sorted(expected) and len(got) >= 4
+    for sid, seg in expected.items():
+        assert got[sid].equals(seg), sid
+    assert stable(metrics_lines(run_dir)) == stable(expected_lines)
+    assert all(line["policy_lag"] == {"min": 0, "mean": 0.0, "max": 0} for line in metrics_lines(run_dir))
+
+
+def test_a_killed_actor_is_dropped_rejoins_with_the_latest_weights_and_nothing_is_lost(tmp_path):
+    with Cluster(tmp_path, "kill") as c:
+        c.start("learner", "learner", *learner_args(4, 0.5, 0.2, "--min-actors", "2"))
+        c.start("overseer", "overseer", "--seed", str(SEED))
+        c.start("a0", "actor", *actor_args("car-0", 1))
+        c.start("a1", "actor", *actor_args("car-1", 2))
+        c.wait_for_log("a1", r"iteration 1: drive for", 120)
+        c.kill("a1", signal.SIGKILL)
+        c.wait_for_log("learner", r"dropping actor car-1 from iteration 1", 60)
+        c.wait_for_log("learner", r"iteration 1: [\d.]+ m without intervention \(1 actors\)", 60)
+        c.start("a1-again", "actor", *actor_args("car-1", 2))
+        m = c.wait_for_log("a1-again", r"now driving version (\d+)", 60)
+        assert c.wait("learner", 180) == 0
+    run_dir = c.runs_dir / "kill"
+    lines = metrics_lines(run_dir)
+    assert [line["iteration"] for line in lines] == [0, 1, 2, 3]
+    assert [line["actors"] for line in lines][:2] == [2, 1] and lines[3]["actors"] == 2
+    assert int(m.group(1)) >= 2  # the weights current when it came back, not those it died with
+    stored = segments(run_dir)
+    assert records_in_log(run_dir) == len(stored)  # nothing stored twice
+    for actor in ("car-0", "car-1"):
+        assert not any((run_dir / "spool" / actor).glob("*.seg"))  # everything cut was acknowledged
+    assert {s.actor_id for s in stored.values()} == {"car-0", "car-1"}
+
+
+def test_learner_stopped_mid_iteration_resumes_from_disk_and_spooled_segments_arrive(tmp_path):
+    with Cluster(tmp_path, "restart") as c:
+        c.start("learner", "learner", *learner_args(3, 0.5, 0.2))
+        c.start("overseer", "overseer", "--seed", str(SEED))
+        c.start("a0", "actor", *actor_args("car-0", 1))
+        c.wait_for_log("a0", r"iteration 1: drive for", 120)
+        c.kill("learner", signal.SIGKILL)
+        spool = c.runs_dir / "restart" / "spool" / "car-0"
+        c.wait_for_log("a0", r"waiting for the learner to acknowledge", 60)
+        waiting = len(list(spool.glob("*.seg")))
+        before = set(segments(c.runs_dir / "restart"))
+        c.start("learner-again", "learner", *learner_args(3, 0.5, 0.2), "--resume")
+        assert c.wait("learner-again", 180) == 0, c.log("learner-again")[-3000:]
+    run_dir = c.runs_dir / "restart"
+    stored = segments(run_dir)
+    assert waiting > 0 and before < set(stored)
+    assert records_in_log(run_dir) == len(stored)
+    assert not any(spool.glob("*.seg"))
+    assert [line["iteration"] for line in metrics_lines(run_dir)] == [0, 1, 2]
+
+
+def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_path):
+    from common.codec import encode_schedule, ScheduleMessage
+
+    run = "junk"
+    with Cluster(tmp_path, run) as c:
+        c.start("learner", "learner", *learner_args(2, 0.4, 0.2))
+        c.start("overseer", "overseer", "--seed", str(SEED))
+        c.start("a0", "actor", *actor_args("car-0", 1))
+        c.wait_for_log("a0", r"iteration 0: drive for", 120)
+        schedule = encode_schedule(ScheduleMessage(0, "drive", 0, 1.0, "lbb", 3, 5, 5, 100))
+        with open_session(c.router.client_options()) as s:
+            for key, payload in [
+                (keys.actor_state(run, "car-0"), b"\x93garbage"),
+                (keys.actor_state(run, "car-9"), b""),
+                (keys.overseer_command(run, "car-0"), b"\xc1"),
+                (keys.learner_weights(run), b"not weights"),
+                (keys.learner_schedule(run), schedule[:-3]),
+                (keys.learner_schedule(run), schedule.replace(b"\xa1v\x01", b"\xa1v\x63", 1)),
+            ]:
+                s.put(key, payload)
+            errors = []
+            for key, payload in [
+                (keys.learner_ingest(run), b"junk"),
+                (keys.learner_ingest(run), bytes(65 * 1024 * 1024)),
+                (keys.learner_report(run), b"\x80"),
+            ]:
+                for reply in s.get(key, payload=payload, timeout=10):
+                    errors.append(reply.err is not None)
+            assert errors == [True, True, True]
+        assert c.wait("learner", 180) == 0
+        assert c.wait("a0", 30) == 0
+        logs = {name: c.log(name) for name in ("learner", "overseer", "a0")}
+    assert logs["overseer"].count("dropped a state") == 2
+    assert "dropped a verdict" in logs["a0"] and "refused weights" in logs["a0"]
+    assert logs["a0"].count("dropped a schedule") == 2
+    assert "dropped a report" in logs["learner"]
+    assert logs["learner"].count("refused") + logs["learner"].count("rejected") >= 2
+    assert [line["iteration"] for line in metrics_lines(c.runs_dir / run)] == [0, 1]
