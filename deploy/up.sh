@@ -2,20 +2,20 @@
 # The main job: a whole cluster on this machine — a Zenoh router, the learner, the
 # overseer and N actors — running a bounded experiment (about 10 minutes on 2 cores)
 # that ends by itself and prints a per-iteration table. Everything lands in
-# runs/<run>/ (config.json, metrics.jsonl, dataset/, checkpoints/, logs/<service>.log).
+# runs/<run>/ (config.json, metrics.jsonl, dataset/, checkpoints/, spool/, logs/<service>.log).
 # Ctrl-C or TERM stops every process this script started.
 #
 #   deploy/up.sh [--actors N] [--scenario highway|racetrack] [--policy subgoal|branched]
 #                [--collect lbb|col|demo] [--iterations N] [--minutes-per-iteration M]
 #                [--bc-minutes M] [--bc-steps N] [--train-steps N] [--schedule sync|async]
-#                [--delay S] [--run NAME] [--port P] [--seed S]
+#                [--delay S] [--run NAME] [--runs-dir DIR] [--port P] [--seed S]
 #                [--connect tcp/HOST:7447]   # only start actors, joined to that router
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 actors=2 scenario=highway policy=subgoal collect=lbb iterations=4 minutes=1.5 bc_minutes=3
-bc_steps=400 train_steps=250 schedule=sync delay=0.5 run="" port=7447 seed=0 connect=""
-usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; }
+bc_steps=400 train_steps=250 schedule=sync delay=0.5 run="" runs_dir=runs port=7447 seed=0 connect=""
+usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --actors) actors=$2; shift 2 ;;
@@ -30,6 +30,7 @@ while [ $# -gt 0 ]; do
     --schedule) schedule=$2; shift 2 ;;
     --delay) delay=$2; shift 2 ;;
     --run) run=$2; shift 2 ;;
+    --runs-dir) runs_dir=$2; shift 2 ;;
     --port) port=$2; shift 2 ;;
     --seed) seed=$2; shift 2 ;;
     --connect) connect=$2; shift 2 ;;
@@ -42,7 +43,7 @@ done
 deploy/setup.sh
 unset SDL_VIDEODRIVER
 lfi=.venv/bin/lfi
-logs="runs/$run/logs"
+logs="$runs_dir/$run/logs"
 mkdir -p "$logs"
 
 pids=()
@@ -86,7 +87,8 @@ sys.exit(1)
 PY
   start learner "$lfi" learner --run "$run" --connect "$endpoint" --schedule "$schedule" --policy "$policy" \
     --collect "$collect" --iterations "$iterations" --minutes-per-iteration "$minutes" --bc-minutes "$bc_minutes" \
-    --bc-steps "$bc_steps" --train-steps "$train_steps" --scenario "$scenario" --seed "$seed" --min-actors "$actors"
+    --bc-steps "$bc_steps" --train-steps "$train_steps" --scenario "$scenario" --seed "$seed" --min-actors "$actors" \
+    --runs-dir "$runs_dir"
   learner_pid=${pids[-1]}
   start overseer "$lfi" overseer --run "$run" --connect "$endpoint" --delay "$delay" --seed "$seed"
 else
@@ -96,7 +98,7 @@ fi
 
 for i in $(seq 0 $((actors - 1))); do
   start "actor-$i" "$lfi" actor --run "$run" --id "car-$i" --seed $((seed + i)) --scenario "$scenario" \
-    --policy "$policy" --connect "$endpoint"
+    --policy "$policy" --connect "$endpoint" --runs-dir "$runs_dir"
 done
 
 if [ -n "$learner_pid" ]; then
@@ -108,7 +110,7 @@ if [ -n "$learner_pid" ]; then
     exit $status
   fi
   sed -n '/^iter |/,$p' "$logs/learner.log"
-  echo "results: runs/$run/metrics.jsonl" >&2
+  echo "results: $runs_dir/$run/metrics.jsonl" >&2
 else
   wait
 fi
