@@ -36,6 +36,7 @@ def run_router(
     stop_event: threading.Event | None = None,
     *,
     ready: threading.Event | None = None,
+    connect: list[str] | None = None,
 ) -> None:
     """Serve as this machine's Zenoh router until SIGINT/SIGTERM or ``stop_event``; close cleanly.
 
@@ -46,7 +47,7 @@ def run_router(
     """
     stop = stop_event or threading.Event()
     listen = list(listen or ([] if config_file else [DEFAULT_LISTEN]))
-    conf = bus.zenoh_config(bus.ZenohOptions(mode="router", connect=[], listen=listen, config_file=config_file))
+    conf = bus.zenoh_config(bus.ZenohOptions(mode="router", connect=list(connect or []), listen=listen, config_file=config_file))
     endpoints = conf.get_json("listen/endpoints")
     peers = conf.get_json("connect/endpoints")
 
@@ -83,9 +84,13 @@ def router_command(
         str,
         typer.Option("--zenoh-config", help="Zenoh JSON5 config file of the router (mesh endpoints, lease, security)."),
     ] = DEFAULT_CONFIG,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option("--connect", help="Another host's router to mesh with, e.g. tcp/10.0.0.2:7447 (repeatable)."),
+    ] = None,
 ) -> None:
     """Run this machine's Zenoh router until Ctrl-C; every local service connects to it."""
     from common.logs import setup_logging
 
     setup_logging("router")
-    run_router(listen=listen, config_file=zenoh_config)
+    run_router(listen=listen, config_file=zenoh_config, connect=connect)

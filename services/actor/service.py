@@ -96,19 +96,25 @@ class BusOverseerLink:
         self.policy_version, self.driver = -1, 0
         self.extra: dict = {}
         self.dropped = 0
+        self.round_trips: list[float] = []
+        """Seconds from each state's put to its verdict's arrival."""
+        self._sent_at = 0.0
         self._inbox: queue.Queue = queue.Queue()
-        self._subscriber = session.declare_subscriber(keys.overseer_command(run, actor_id), self._inbox.put)
+        self._subscriber = session.declare_subscriber(
+            keys.overseer_command(run, actor_id), lambda sample: self._inbox.put((time.perf_counter(), sample))
+        )
 
     def send(self, episode: int, features: Features, demonstrate: bool = False) -> None:
         extra = dict(self.extra, demonstrate=int(demonstrate))
         payload = encode_state(self.actor_id, episode, features, extra, policy_version=self.policy_version, driver=self.driver)
+        self._sent_at = time.perf_counter()
         put_reliable(self.session, self.state_key, payload, express=True)
 
     def receive(self, episode: int, step: int) -> Verdict:
         waited, said = 0.0, False
         while True:
             try:
-                sample = self._inbox.get(timeout=0.05)
+                arrived, sample = self._inbox.get(timeout=0.05)
             except queue.Empty:
                 if self.stop.is_set():
                     raise Stopped from None
@@ -128,6 +134,7 @@ class BusOverseerLink:
                 log.warning("dropped a verdict for %s on my key", actor_id)
                 continue
             if (verdict.episode, verdict.step) == (episode, step):
+                self.round_trips.append(arrived - self._sent_at)
                 if said:
                     log.info("the overseer answers again")
                 self.driver = int(verdict.takeover)
@@ -319,10 +326,19 @@ class ActorService:
         )
         log.info("iteration %d: %s for %.1f simulated minutes (seed %d)", schedule.iteration, schedule.phase, schedule.minutes, seed)
         self.link.policy_version = policy.version
+        self.link.round_trips = []
+        start = time.perf_counter()
         try:
             metrics = actor.run(schedule.minutes * 60.0)
         finally:
             env.close()
+        elapsed = time.perf_counter() - start
+        rtt = sorted(self.link.round_trips) or [0.0]
+        log.info(
+            "iteration %d: drove %d steps in %.2f s (%.1f steps/s); verdict round trip p50 %.2f ms, p99 %.2f ms",
+            schedule.iteration, metrics.steps, elapsed, metrics.steps / max(elapsed, 1e-9),
+            1e3 * rtt[len(rtt) // 2], 1e3 * rtt[min(len(rtt) - 1, int(0.99 * len(rtt)))],
+        )
         while not self.shipper.wait_empty(timeout=1.0):
             if self.stop.is_set():
                 raise Stopped

@@ -1,0 +1,313 @@
+"""`lfi bench`: what the distributed system costs, measured against one process in the same run.
+
+Prints one table per measurement (numbers go into the README):
+
+1. actor steps/s through the full stack (router, overseer process, lockstep verdicts,
+   policy inference, telemetry, segments shipped to a learner) against the same
+   `DrivingEnv` stepping with the same policy inference and the in-process overseer
+   and backtracker in one process (the ratio is the cost the bus adds), per scenario;
+2. weight propagation: learner put → swapped in every actor, p50/p99 ms, for the real
+   model size, with 1 and 4 actor processes;
+3. verdict round trip (state put → verdict received) p50/p99 ms, from (1)'s actors;
+4. ingest throughput: frames per second acknowledged durable, one shipper to the learner's
+   ingest server and data set;
+5. aggregate steps/s with 1, 2 and 4 actors.
+
+Everything runs on this machine over loopback, with real processes where the system has
+them. The policy is an untrained sub-goal network (inference costs the same).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+LFI = [sys.executable, "-m", "services.cli"]
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _percentile(values: list[float], q: float) -> float:
+    values = sorted(values)
+    return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
+
+
+# -- 1, 3, 5: actors through the full stack -------------------------------------------------
+
+
+def in_process_steps_per_s(scenario: str, minutes: float) -> float:
+    """The serial mode: env + inference + in-process overseer + backtracker, no bus."""
+    from common.models import ModelSettings
+    from services.actor.actor import Actor, LocalOverseerLink
+    from services.actor.backtracker import BacktrackSettings, Backtracker
+    from services.actor.highway import DrivingEnv, WorldSettings
+    from services.actor.policies import LearnedPolicy
+    from services.overseer.overseer import Overseer
+
+    from common.weights import to_named_tensors
+
+    policy = LearnedPolicy(ModelSettings(policy="subgoal"))
+    policy.update(to_named_tensors(policy.model, 0))
+    env = DrivingEnv(WorldSettings(scenario=scenario, seed=100000))
+    actor = Actor("bench", env, policy, LocalOverseerLink(Overseer(), "bench"), [Backtracker(BacktrackSettings(), lambda seg: None, "bench")])
+    start = time.perf_counter()
+    metrics = actor.run(minutes * 60)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return metrics.steps / elapsed
+
+
+class _Cluster:
+    def __init__(self, tmp: Path, run: str):
+        self.tmp, self.run, self.port = tmp, run, _free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.procs: list[subprocess.Popen] = []
+        (tmp / "logs").mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.pop("SDL_VIDEODRIVER", None)
+        log = open(self.tmp / "logs" / f"{name}.log", "w")
+        p = subprocess.Popen([*LFI, *args], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        self.procs.append(p)
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.tmp / "logs" / f"{name}.log").read_text()
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def cluster_drive(scenario: str, actors: int, minutes: float) -> dict:
+    """A real cluster drives one sync iteration; per-actor steps/s and verdict round trips from their logs."""
+    with tempfile.TemporaryDirectory() as d:
+        c = _Cluster(Path(d), "bench")
+        try:
+            c.start("router", "router", "--listen", c.endpoint)
+            time.sleep(1.0)
+            common = ["--run", "bench", "--connect", c.endpoint]
+            learner = c.start(
+                "learner", "learner", *common, "--runs-dir", d, "--scenario", scenario, "--iterations", "1",
+                "--minutes-per-iteration", str(minutes), "--bc-minutes", "0.05", "--bc-steps", "1",
+                "--min-actors", str(actors), "--threads", "1",
+            )
+            c.start("overseer", "overseer", *common)
+            for i in range(actors):
+                c.start(f"actor-{i}", "actor", *common, "--runs-dir", d, "--id", f"car-{i}", "--seed", str(i), "--scenario", scenario)
+            learner.wait(600)
+            out = []
+            for i in range(actors):
+                m = re.search(
+                    r"iteration 0: drove (\d+) steps in ([\d.]+) s \(([\d.]+) steps/s\); verdict round trip p50 ([\d.]+) ms, p99 ([\d.]+) ms",
+                    c.log(f"actor-{i}"),
+                )
+                if m is None:
+                    raise RuntimeError(f"actor-{i} did not report its drive:\n{c.log(f'actor-{i}')[-2000:]}")
+                out.append({"steps": int(m[1]), "seconds": float(m[2]), "steps_per_s": float(m[3]), "rtt_p50_ms": float(m[4]), "rtt_p99_ms": float(m[5])})
+            return {"actors": out, "aggregate_steps_per_s": sum(a["steps"] for a in out) / max(a["seconds"] for a in out)}
+        finally:
+            c.close()
+
+
+# -- 2: weight propagation -------------------------------------------------------------------
+
+
+def weight_probe(endpoint: str, run: str, versions: int) -> None:
+    """An actor's weight path alone: subscribe, swap in between 1 ms 'steps', print when each version landed."""
+    from common.bus import ZenohOptions, open_session
+    from common.models import ModelSettings
+    from services.actor.policies import LearnedPolicy
+    from services.actor.service import WeightSubscriber
+
+    policy = LearnedPolicy(ModelSettings(policy="subgoal"))
+    with open_session(ZenohOptions(connect=[endpoint], gossip=False)) as session:
+        sub = WeightSubscriber(session, run, "subgoal")
+        print("ready", flush=True)
+        while policy.version < versions - 1:
+            if sub.update(policy):
+                print(json.dumps({"version": policy.version, "t": time.time()}), flush=True)
+            time.sleep(0.001)
+        sub.close()
+
+
+def weight_propagation(actors: int, versions: int = 20) -> dict:
+    import torch
+
+    from common import keys
+    from common.bus import ZenohOptions, open_session, put_reliable
+    from common.codec import encode_weights
+    from common.models import ModelSettings, build_model
+    from common.weights import fingerprint, to_named_tensors
+    from services.router import run_router
+
+    port = _free_port()
+    endpoint, stop, ready = f"tcp/127.0.0.1:{port}", threading.Event(), threading.Event()
+    router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready}, daemon=True)
+    router.start()
+    ready.wait(10)
+    env = dict(os.environ)
+    env.pop("SDL_VIDEODRIVER", None)
+    probes = [
+        subprocess.Popen([sys.executable, "-c", f"from services.bench import weight_probe; weight_probe({endpoint!r}, 'wbench', {versions})"],
+                         stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        for _ in range(actors)
+    ]
+    try:
+        for p in probes:
+            assert p.stdout.readline().strip() == "ready"
+        model = build_model(ModelSettings(policy="subgoal"))
+        put_at, size = {}, 0
+        with open_session(ZenohOptions(connect=[endpoint], gossip=False)) as session:
+            time.sleep(0.5)
+            for v in range(versions):
+                with torch.no_grad():
+                    for p in model.parameters():
+                        p.add_(0.001)
+                data = encode_weights(to_named_tensors(model, v), "subgoal", fingerprint(model))
+                size = len(data)
+                put_at[v] = time.time()
+                put_reliable(session, keys.learner_weights("wbench"), data)
+                time.sleep(0.3)
+        landed: dict[int, list[float]] = {}
+        for p in probes:
+            out, _ = p.communicate(timeout=60)
+            for line in out.splitlines():
+                if line.startswith("{"):
+                    r = json.loads(line)
+                    landed.setdefault(r["version"], []).append(r["t"])
+        latencies = [1e3 * (max(ts) - put_at[v]) for v, ts in landed.items() if len(ts) == actors]
+        return {"actors": actors, "versions": len(latencies), "mb": size / 1e6, "p50_ms": _percentile(latencies, 0.5), "p99_ms": _percentile(latencies, 0.99)}
+    finally:
+        for p in probes:
+            if p.poll() is None:
+                p.kill()
+        stop.set()
+        router.join(10)
+
+
+# -- 4: ingest throughput ----------------------------------------------------------------------
+
+
+def ingest_throughput(segments: int = 60, steps: int = 100) -> dict:
+    import numpy as np
+
+    from common.bus import ZenohOptions, open_session
+    from common.segment import Segment
+    from services.actor.shipper import SegmentShipper
+    from services.learner.dataset import SegmentStore
+    from services.learner.ingest import IngestServer
+    from services.router import run_router
+
+    port = _free_port()
+    endpoint, stop, ready = f"tcp/127.0.0.1:{port}", threading.Event(), threading.Event()
+    router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready}, daemon=True)
+    router.start()
+    ready.wait(10)
+    rng = np.random.default_rng(0)
+
+    def segment(i: int) -> Segment:
+        n = steps
+        return Segment(
+            segment_id=f"bench/{i}/0", actor_id="bench", episode=i, mode="lbb", stack=4,
+            steps=np.arange(n, dtype=np.int64), frames=rng.integers(0, 256, (3 + n, 84, 84), dtype=np.uint8),
+            speed=np.full(n, 10, np.float32), command=np.zeros(n, np.int8), action=np.zeros((n, 2), np.float32),
+            label=np.zeros((n, 2), np.float32), labelled=np.ones(n, bool), backtracked=np.zeros(n, bool),
+            driver=np.ones(n, np.uint8), policy_version=np.zeros(n, np.int64), sim_time=np.arange(n) * 0.2, distance=np.arange(n) * 2.0,
+        )
+
+    batch = [segment(i) for i in range(segments)]
+    options = ZenohOptions(connect=[endpoint], gossip=False)
+    with tempfile.TemporaryDirectory() as d, open_session(options) as learner_session, open_session(options) as actor_session:
+        store = SegmentStore(Path(d) / "dataset")
+        server = IngestServer(learner_session, "ibench")
+        done = threading.Event()
+
+        def serve():
+            while not done.is_set():
+                server.serve_pending(store, timeout=0.05)
+
+        worker = threading.Thread(target=serve, daemon=True)
+        worker.start()
+        shipper = SegmentShipper(actor_session, "ibench", Path(d) / "spool")
+        start = time.perf_counter()
+        for seg in batch:
+            shipper.ship(seg)
+        ok = shipper.wait_empty(timeout=300)
+        elapsed = time.perf_counter() - start
+        shipper.close()
+        done.set()
+        worker.join(10)
+        server.close()
+        stored = len(store)
+        store.close()
+    stop.set()
+    router.join(10)
+    if not ok:
+        raise RuntimeError("ingest benchmark: segments left unacknowledged")
+    return {"segments": stored, "frames": segments * steps, "seconds": elapsed, "frames_per_s": segments * steps / elapsed}
+
+
+# -- the command -----------------------------------------------------------------------------
+
+
+def bench_command(
+    minutes: Annotated[float, typer.Option(help="Simulated minutes each actor drives per measurement.")] = 1.0,
+    scenarios: Annotated[list[str], typer.Option("--scenario", help="Scenarios for (1) (repeatable).")] = ["highway", "racetrack"],  # noqa: B006
+    out: Annotated[str | None, typer.Option(help="Also write the results as JSON here.")] = None,
+):
+    """Measure the cost of the bus: steps/s vs one process, weight propagation, verdict round trip, ingest, scaling."""
+    from common.logs import setup_logging
+
+    setup_logging("bench", level="WARNING")
+    results: dict = {}
+    typer.echo("(1) actor steps/s: full stack vs one process; (3) verdict round trip")
+    typer.echo("scenario | in-process steps/s | full stack steps/s | ratio | rtt p50 ms | rtt p99 ms")
+    for scenario in scenarios:
+        base = in_process_steps_per_s(scenario, minutes)
+        full = cluster_drive(scenario, 1, minutes)
+        a = full["actors"][0]
+        results[f"stack/{scenario}"] = {"in_process": base, "full": a}
+        typer.echo(f"{scenario} | {base:.1f} | {a['steps_per_s']:.1f} | {a['steps_per_s'] / base:.2f} | {a['rtt_p50_ms']:.2f} | {a['rtt_p99_ms']:.2f}")
+    typer.echo("\n(2) weight propagation, learner put -> swapped in every actor")
+    typer.echo("actors | versions | MB | p50 ms | p99 ms")
+    for n in (1, 4):
+        w = weight_propagation(n)
+        results[f"weights/{n}"] = w
+        typer.echo(f"{n} | {w['versions']} | {w['mb']:.1f} | {w['p50_ms']:.1f} | {w['p99_ms']:.1f}")
+    typer.echo("\n(4) ingest throughput (100-step segments of 84x84 frames, acknowledged after fsync)")
+    i = ingest_throughput()
+    results["ingest"] = i
+    typer.echo(f"segments {i['segments']} | frames {i['frames']} | {i['seconds']:.2f} s | {i['frames_per_s']:.0f} frames/s")
+    typer.echo(f"\n(5) aggregate steps/s, {scenarios[0]}")
+    typer.echo("actors | aggregate steps/s | per actor")
+    for n in (1, 2, 4):
+        c = cluster_drive(scenarios[0], n, minutes)
+        results[f"scaling/{n}"] = c
+        typer.echo(f"{n} | {c['aggregate_steps_per_s']:.1f} | " + ", ".join(f"{a['steps_per_s']:.1f}" for a in c["actors"]))
+    if out:
+        Path(out).write_text(json.dumps(results, indent=2))
