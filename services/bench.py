@@ -49,6 +49,26 @@ def _percentile(values: list[float], q: float) -> float:
     return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
 
 
+# -- 0: the world alone ------------------------------------------------------------------------
+
+
+def env_steps_per_s(scenario: str, steps: int = 600) -> float:
+    """DrivingEnv steps/s with the expert driving (frames rendered, features computed)."""
+    from services.actor.highway import DrivingEnv, WorldSettings
+    from services.overseer.expert import Expert
+
+    env, expert = DrivingEnv(WorldSettings(scenario=scenario, seed=0)), Expert()
+    _, info = env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, info = env.step(expert.act(info["features"]))
+        if terminated or truncated:
+            _, info = env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps / elapsed
+
+
 # -- 1, 3, 5: actors through the full stack -------------------------------------------------
 
 
@@ -123,7 +143,7 @@ def cluster_drive(scenario: str, actors: int, minutes: float) -> dict:
             out = []
             for i in range(actors):
                 m = re.search(
-                    r"iteration 0: drove (\d+) steps in ([\d.]+) s \(([\d.]+) steps/s\); verdict round trip p50 ([\d.]+) ms, p99 ([\d.]+) ms",
+                    r"iteration 0 \(drive\): drove (\d+) steps in ([\d.]+) s \(([\d.]+) steps/s\); verdict round trip p50 ([\d.]+) ms, p99 ([\d.]+) ms",
                     c.log(f"actor-{i}"),
                 )
                 if m is None:
@@ -279,33 +299,47 @@ def bench_command(
     minutes: Annotated[float, typer.Option(help="Simulated minutes each actor drives per measurement.")] = 1.0,
     scenarios: Annotated[list[str], typer.Option("--scenario", help="Scenarios for (1) (repeatable).")] = ["highway", "racetrack"],  # noqa: B006
     out: Annotated[str | None, typer.Option(help="Also write the results as JSON here.")] = None,
+    only: Annotated[list[str] | None, typer.Option(help="Run only these parts (repeatable): env, stack, weights, ingest, scaling.")] = None,
 ):
     """Measure the cost of the bus: steps/s vs one process, weight propagation, verdict round trip, ingest, scaling."""
     from common.logs import setup_logging
 
     setup_logging("bench", level="WARNING")
+    parts = set(only or ("env", "stack", "weights", "ingest", "scaling"))
     results: dict = {}
-    typer.echo("(1) actor steps/s: full stack vs one process; (3) verdict round trip")
-    typer.echo("scenario | in-process steps/s | full stack steps/s | ratio | rtt p50 ms | rtt p99 ms")
-    for scenario in scenarios:
+    if "env" in parts:
+        typer.echo("(0) DrivingEnv steps/s, expert driving, 84x84x4 frames rendered")
+        typer.echo("scenario | steps/s")
+        for scenario in ("highway", "racetrack"):
+            rate = env_steps_per_s(scenario)
+            results[f"env/{scenario}"] = rate
+            typer.echo(f"{scenario} | {rate:.1f}")
+        typer.echo("")
+    if "stack" in parts:
+        typer.echo("(1) actor steps/s: full stack vs one process; (3) verdict round trip")
+        typer.echo("scenario | in-process steps/s | full stack steps/s | ratio | rtt p50 ms | rtt p99 ms")
+    for scenario in scenarios if "stack" in parts else ():
         base = in_process_steps_per_s(scenario, minutes)
         full = cluster_drive(scenario, 1, minutes)
         a = full["actors"][0]
         results[f"stack/{scenario}"] = {"in_process": base, "full": a}
         typer.echo(f"{scenario} | {base:.1f} | {a['steps_per_s']:.1f} | {a['steps_per_s'] / base:.2f} | {a['rtt_p50_ms']:.2f} | {a['rtt_p99_ms']:.2f}")
-    typer.echo("\n(2) weight propagation, learner put -> swapped in every actor")
-    typer.echo("actors | versions | MB | p50 ms | p99 ms")
-    for n in (1, 4):
+    if "weights" in parts:
+        typer.echo("\n(2) weight propagation, learner put -> swapped in every actor")
+        typer.echo("actors | versions | MB | p50 ms | p99 ms")
+    for n in (1, 4) if "weights" in parts else ():
         w = weight_propagation(n)
         results[f"weights/{n}"] = w
         typer.echo(f"{n} | {w['versions']} | {w['mb']:.1f} | {w['p50_ms']:.1f} | {w['p99_ms']:.1f}")
-    typer.echo("\n(4) ingest throughput (100-step segments of 84x84 frames, acknowledged after fsync)")
-    i = ingest_throughput()
-    results["ingest"] = i
-    typer.echo(f"segments {i['segments']} | frames {i['frames']} | {i['seconds']:.2f} s | {i['frames_per_s']:.0f} frames/s")
-    typer.echo(f"\n(5) aggregate steps/s, {scenarios[0]}")
-    typer.echo("actors | aggregate steps/s | per actor")
-    for n in (1, 2, 4):
+    if "ingest" in parts:
+        typer.echo("\n(4) ingest throughput (100-step segments of 84x84 frames, acknowledged after fsync)")
+        i = ingest_throughput()
+        results["ingest"] = i
+        typer.echo(f"segments {i['segments']} | frames {i['frames']} | {i['seconds']:.2f} s | {i['frames_per_s']:.0f} frames/s")
+    if "scaling" in parts:
+        typer.echo(f"\n(5) aggregate steps/s, {scenarios[0]}")
+        typer.echo("actors | aggregate steps/s | per actor")
+    for n in (1, 2, 4) if "scaling" in parts else ():
         c = cluster_drive(scenarios[0], n, minutes)
         results[f"scaling/{n}"] = c
         typer.echo(f"{n} | {c['aggregate_steps_per_s']:.1f} | " + ", ".join(f"{a['steps_per_s']:.1f}" for a in c["actors"]))

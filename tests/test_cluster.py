@@ -162,3 +162,20 @@ def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_pat
     assert "dropped a report" in logs["learner"]
     assert logs["learner"].count("refused") + logs["learner"].count("rejected") >= 2
     assert [line["iteration"] for line in metrics_lines(c.runs_dir / run)] == [0, 1]
+
+
+def test_async_schedule_keeps_actors_driving_and_counts_policy_lag(tmp_path):
+    with Cluster(tmp_path, "free") as c:
+        c.start("learner", "learner", *learner_args(3, 0.2, 0.2, "--schedule", "async", "--publish-every", "3"))
+        c.start("overseer", "overseer", "--seed", str(SEED))
+        c.start("a0", "actor", *actor_args("car-0", 1))
+        assert c.wait("learner", 180) == 0, c.log("learner")[-3000:]
+        assert c.wait("a0", 60) == 0
+        actor_log = c.log("a0")
+    lines = metrics_lines(c.runs_dir / "free")
+    assert [line["iteration"] for line in lines] == [0, 1, 2]
+    versions = [line["policy_version"] for line in lines]
+    assert versions == sorted(versions) and versions[-1] >= 1
+    assert all(set(line["policy_lag"]) == {"min", "mean", "max"} and line["policy_lag"]["min"] >= 0 for line in lines)
+    assert "demonstrate for" in actor_log and actor_log.count("(drive): drove") >= 3
+    assert "now driving version 1" in actor_log  # swapped mid-drive, no barrier

@@ -335,8 +335,8 @@ class ActorService:
         elapsed = time.perf_counter() - start
         rtt = sorted(self.link.round_trips) or [0.0]
         log.info(
-            "iteration %d: drove %d steps in %.2f s (%.1f steps/s); verdict round trip p50 %.2f ms, p99 %.2f ms",
-            schedule.iteration, metrics.steps, elapsed, metrics.steps / max(elapsed, 1e-9),
+            "iteration %d (%s): drove %d steps in %.2f s (%.1f steps/s); verdict round trip p50 %.2f ms, p99 %.2f ms",
+            schedule.iteration, schedule.phase, metrics.steps, elapsed, metrics.steps / max(elapsed, 1e-9),
             1e3 * rtt[len(rtt) // 2], 1e3 * rtt[min(len(rtt) - 1, int(0.99 * len(rtt)))],
         )
         while not self.shipper.wait_empty(timeout=1.0):
