@@ -278,6 +278,14 @@ class SubgoalPolicy(nn.Module):
         """π(s_t, g) for an already encoded state and any goal embedding."""
         return self.bottom(state, goal)
 
+    def forward_with_goals(self, frames: torch.Tensor, speed: torch.Tensor, command: torch.Tensor):
+        """The inference path plus, from the same ψ(o_t), ĝ_{t+k} and g_t = φ(ψ(o_t)):
+        (steer, brake logit, ĝ_{t+k}, g_t). The actor keeps ĝ to compare with the g it reaches k steps later."""
+        state = self.encoder(frames, speed)
+        g_hat = self.top(state, command)
+        steer, brake_logit = self.bottom(state, g_hat)
+        return steer, brake_logit, g_hat, self.goal_encoder(state)
+
 
 POLICIES: dict[str, type[nn.Module]] = {"branched": BranchedPolicy, "subgoal": SubgoalPolicy}
 
@@ -295,6 +303,17 @@ def act(model: nn.Module, frames: np.ndarray, speed: float, command: int) -> np.
     learner can call it on the model it is training. Brake is 1 where
     sigmoid(logit) ≥ 0.5, i.e. logit ≥ 0.
     """
+    return _infer_one(model, frames, speed, command, model)[0]
+
+
+@torch.no_grad()
+def act_with_goals(model: SubgoalPolicy, frames: np.ndarray, speed: float, command: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`act` for a sub-goal policy, plus ĝ_{t+k} and g_t of this step (one encoder pass)."""
+    action, g_hat, g = _infer_one(model, frames, speed, command, model.forward_with_goals)
+    return action, g_hat[0].numpy(), g[0].numpy()
+
+
+def _infer_one(model: nn.Module, frames: np.ndarray, speed: float, command: int, fn):
     n = model.settings.n_commands
     if not isinstance(command, (int, np.integer)) or isinstance(command, bool) or not 0 <= int(command) < n:
         raise ValueError(f"command must be an int in [0, {n}), got {command!r}")
@@ -305,13 +324,13 @@ def act(model: nn.Module, frames: np.ndarray, speed: float, command: int) -> np.
     was_training = model.training
     model.eval()
     try:
-        steer, brake_logit = model(x, v, c)
+        steer, brake_logit, *rest = fn(x, v, c)
     finally:
         model.train(was_training)
     steer_value = float(np.clip(steer.item(), -1.0, 1.0))
     brake_value = 1.0 if brake_logit.item() >= 0.0 else 0.0
     # NaN survives the clip; validate_action turns it into an error rather than a command.
-    return validate_action([steer_value, brake_value])
+    return (validate_action([steer_value, brake_value]), *[r.cpu() for r in rest])
 
 
 def _replicate_pad(x: torch.Tensor, pad: int, dim: int) -> torch.Tensor:

@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 class Policy(Protocol):
-    """What drives the car when the expert does not."""
+    """What drives the car when the expert does not (and may have a `reset()` for new episodes)."""
 
     version: int
 
@@ -102,6 +102,8 @@ class Actor:
         features: Features = info["features"]
         for adder in self.adders:
             adder.add_first(episode)
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
         start_time, reason = features.sim_time, None
         while True:
             if self.between_steps is not None:

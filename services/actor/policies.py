@@ -67,8 +67,20 @@ class LearnedPolicy:
             self.model = build_model(model_settings)
         self.model.eval()
         self.version = -1
+        self.subgoals: SubgoalDistance | None = None
+        """Tracks the live sub-goal distance once `track_subgoals(k)` was called (sub-goal policies)."""
         if payload is not None:
             self.update(payload)
+
+    def track_subgoals(self, k: int) -> None:
+        """Compute ‖ĝ_{t−k} − g_t‖ while driving (a sub-goal policy only)."""
+        if self.model.settings.policy == "subgoal" and k > 0:
+            self.subgoals = SubgoalDistance(k)
+
+    def reset(self) -> None:
+        """A new episode: sub-goals of the last one say nothing about this one."""
+        if self.subgoals is not None:
+            self.subgoals.reset()
 
     def update(self, payload: dict) -> int:
         from common.weights import load_named_tensors
@@ -77,6 +89,34 @@ class LearnedPolicy:
         return self.version
 
     def act(self, observation: dict) -> np.ndarray:
-        from common.models import act
+        from common.models import act, act_with_goals
 
-        return act(self.model, observation["frames"], float(observation["speed"]), int(observation["command"]))
+        frames, speed, command = observation["frames"], float(observation["speed"]), int(observation["command"])
+        if self.subgoals is None:
+            return act(self.model, frames, speed, command)
+        action, g_hat, g = act_with_goals(self.model, frames, speed, command)
+        self.subgoals.observe(g_hat, g)
+        return action
+
+
+class SubgoalDistance:
+    """‖φ̂_k(s_{t−k}, c_{t−k}) − φ(s_t)‖: how far the state reached is from the sub-goal
+    the top level predicted k steps ago (the monitor plots it beside the takeovers).
+
+    `observe(ĝ_t, g_t)` once per policy step; `latest` is the distance at the last step,
+    or None until k steps have been seen (or after `reset`, at an episode start)."""
+
+    def __init__(self, k: int):
+        from collections import deque
+
+        self.k = k
+        self._predicted: deque = deque(maxlen=k)
+        self.latest: float | None = None
+
+    def observe(self, g_hat: np.ndarray, g: np.ndarray) -> None:
+        self.latest = float(np.linalg.norm(self._predicted[0] - g)) if len(self._predicted) == self.k else None
+        self._predicted.append(g_hat)
+
+    def reset(self) -> None:
+        self._predicted.clear()
+        self.latest = None

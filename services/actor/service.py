@@ -315,6 +315,8 @@ class ActorService:
 
         env = DrivingEnv(dataclasses.replace(self.world, seed=seed))
         policy = ZeroPolicy() if demonstrating else self.policy
+        self.policy.track_subgoals(schedule.k)
+        self.link.extra = {}
         actor = Actor(
             s.actor_id,
             env,
@@ -370,6 +372,9 @@ class ActorService:
     def _between_steps(self) -> None:
         if self.weights.update(self.policy):
             self.link.policy_version = self.policy.version
+        # The distance of the step just taken travels with the next step's state.
+        subgoals = self.policy.subgoals
+        self.link.extra = {} if subgoals is None or subgoals.latest is None else {"subgoal_distance": subgoals.latest}
 
     def _wait_for_version(self, version: int) -> None:
         asked = 0.0

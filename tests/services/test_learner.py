@@ -113,3 +113,21 @@ def test_arrival_order_does_not_change_training(tmp_path):
         weights.append(params(learner))
         store.close()
     assert all(torch.equal(x, y) for x, y in zip(*weights))
+
+
+def test_live_subgoal_distance_compares_the_prediction_of_k_steps_ago_with_the_goal_reached():
+    from services.actor.policies import SubgoalDistance
+
+    d = SubgoalDistance(k=2)
+    g_hats = [np.array([float(t), 0.0]) for t in range(5)]
+    goals = [np.array([0.0, float(t)]) for t in range(5)]
+    seen = []
+    for g_hat, g in zip(g_hats, goals):
+        d.observe(g_hat, g)
+        seen.append(d.latest)
+    # step t compares ĝ_{t-2} = [t-2, 0] with g_t = [0, t]
+    assert seen[:2] == [None, None]
+    assert seen[2:] == pytest.approx([np.hypot(0, 2), np.hypot(1, 3), np.hypot(2, 4)])
+    d.reset()
+    d.observe(g_hats[0], goals[0])
+    assert d.latest is None
