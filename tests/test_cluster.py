@@ -2,15 +2,11 @@
 
 import json
 import signal
-import struct
-import time
 
-import zenoh
 
 from cluster_helpers import Cluster
 from common import keys
 from common.bus import open_session
-from common.codec import decode_ack
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
 from services.learner.experiment import ExperimentSettings, run_experiment
 from services.learner.learner import LearnerSettings

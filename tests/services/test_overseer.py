@@ -1,7 +1,6 @@
 """The danger judgement, the reaction delay and the hold, on synthetic features."""
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
