@@ -1,12 +1,14 @@
 """The actor-learner system as separate processes over a real Zenoh router on loopback."""
 
 import json
+import math
 import signal
 
 
 from cluster_helpers import Cluster
 from common import keys
 from common.bus import open_session
+from common.codec import decode_state
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
 from services.learner.experiment import ExperimentSettings, run_experiment
 from services.learner.learner import LearnerSettings
@@ -59,13 +61,20 @@ def test_one_actor_on_the_bus_builds_the_same_data_set_as_one_process(tmp_path):
     expected_lines = run_experiment(solo)
     expected = segments(tmp_path / "solo" / "solo")
 
-    with Cluster(tmp_path, "bus") as c:
+    states = []
+    with Cluster(tmp_path, "bus") as c, open_session(c.router.client_options()) as watcher:
+        watcher.declare_subscriber(keys.all_actor_states("bus"), lambda sample: states.append(sample.payload.to_bytes()))
         c.start("learner", "learner", *learner_args(2))
         c.start("overseer", "overseer", "--seed", str(SEED))
         c.start("actor", "actor", *actor_args("car-0"))
         assert c.wait("learner", 180) == 0, c.log("learner")[-3000:]
         assert c.wait("actor", 30) == 0
     run_dir = c.runs_dir / "bus"
+    # the live sub-goal distance travels with the states of the drive phases, finite
+    decoded = [decode_state(x) for x in states]
+    distances = [m.extra["subgoal_distance"] for m in decoded if "subgoal_distance" in m.extra]
+    assert len(distances) > 10 and all(math.isfinite(d) and d >= 0 for d in distances)
+    assert not any("subgoal_distance" in m.extra for m in decoded if m.extra.get("demonstrate"))
     got = segments(run_dir)
     assert sorted(got) == sorted(expected) and len(got) >= 4
     for sid, seg in expected.items():
