@@ -198,6 +198,7 @@ class ScheduleFollower:
     def __init__(self, session: zenoh.Session, run: str):
         self.session, self.key = session, keys.learner_schedule(run)
         self._latest: ScheduleMessage | None = None
+        self._heard = 0
         self._changed = threading.Condition()
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
 
@@ -209,6 +210,7 @@ class ScheduleFollower:
             return
         with self._changed:
             self._latest = schedule
+            self._heard += 1
             self._changed.notify_all()
 
     @property
@@ -216,24 +218,26 @@ class ScheduleFollower:
         with self._changed:
             return self._latest
 
-    def next_after(self, done: set, stop: threading.Event) -> ScheduleMessage:
-        """Wait for a schedule whose (iteration, phase) is not in `done`."""
+    def next_after(self, heard: int, stop: threading.Event) -> tuple[int, ScheduleMessage]:
+        """Wait for a schedule announced after the `heard`-th one; return (its number, it).
+
+        Counting announcements, not contents, lets a restarted learner's identical
+        re-announcement be noticed."""
         asked, waited = 0.0, 0.0
         while not stop.is_set():
             with self._changed:
-                latest = self._latest
-                if latest is not None and (latest.iteration, latest.phase) not in done:
-                    return latest
+                if self._heard > heard and self._latest is not None:
+                    return self._heard, self._latest
                 self._changed.wait(0.1)
             waited += 0.1
-            if waited - asked >= 1.0:  # no schedule heard yet: ask the learner
+            if self._latest is None and waited - asked >= 1.0:  # nothing heard yet: ask the learner
                 for reply in self.session.get(self.key, timeout=1.0):
                     if reply.ok is not None:
                         self._on_sample(reply.ok)
                 asked = waited
-            if waited >= 5.0 and latest is None:
-                log.info("waiting for the learner's schedule on %s", self.key)
-                waited, asked = 0.0, 0.0
+                if waited >= 5.0:
+                    log.info("waiting for the learner's schedule on %s", self.key)
+                    waited, asked = 0.0, 0.0
         raise Stopped
 
     def close(self) -> None:
@@ -259,26 +263,30 @@ class ActorService:
         self.schedule = ScheduleFollower(session, s.run)
         self.shipper = SegmentShipper(session, s.run, spool)
         self.policy = LearnedPolicy(self.model_settings)
-        self.segments_cut = 0
+        self._reports: dict[tuple[int, str], ReportMessage] = {}
         log.info("actor %s on %s (seed %d), spool %s", s.actor_id, self.world.scenario, s.seed, spool)
 
     def run(self, stop: threading.Event | None = None) -> None:
         """Drive what the learner schedules until it says done or `stop` is set."""
         if stop is not None:
             threading.Thread(target=lambda: (stop.wait(), self.stop.set()), daemon=True).start()
-        done: set = set()
+        heard = 0
         try:
             self.weights.fetch_latest()
             while True:
-                schedule = self.schedule.next_after(done, self.stop)
+                heard, schedule = self.schedule.next_after(heard, self.stop)
                 if schedule.phase == "done":
                     log.info("the learner says the run is over")
                     return
-                if schedule.continuous:
+                phase = (schedule.iteration, schedule.phase)
+                if phase in self._reports:
+                    # Announced again: a restarted learner lost our report. Our segments
+                    # are all acknowledged; say so once more.
+                    self.report(self._reports[phase])
+                elif schedule.continuous:
                     self.drive_continuously(schedule)
                 else:
                     self.drive_phase(schedule)
-                done.add((schedule.iteration, schedule.phase))
         except Stopped:
             log.info("stopping")
         finally:
@@ -346,7 +354,9 @@ class ActorService:
                 raise Stopped
             log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
         values = {k: v for k, v in metrics.to_dict().items() if k != "kept"}
-        self.report(ReportMessage(actor_id=s.actor_id, iteration=schedule.iteration, phase=schedule.phase, segments=cut, metrics=values))
+        report = ReportMessage(actor_id=s.actor_id, iteration=schedule.iteration, phase=schedule.phase, segments=cut, metrics=values)
+        self._reports[(schedule.iteration, schedule.phase)] = report
+        self.report(report)
 
     def report(self, report: ReportMessage) -> None:
         """Deliver a phase report to the learner, retrying until it is acknowledged."""
