@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job: a whole cluster on this machine — a Zenoh router, the learner, the
-# overseer and N actors — running a bounded experiment (about 10 minutes on 2 cores)
+# overseer, the monitor and N actors — running a bounded experiment (about 10 minutes on 2 cores)
 # that ends by itself and prints a per-iteration table. Everything lands in
 # runs/<run>/ (config.json, metrics.jsonl, dataset/, checkpoints/, spool/, logs/<service>.log).
 # Ctrl-C or TERM stops every process this script started.
@@ -9,13 +9,14 @@
 #                [--collect lbb|col|demo] [--iterations N] [--minutes-per-iteration M]
 #                [--bc-minutes M] [--bc-steps N] [--train-steps N] [--schedule sync|async]
 #                [--delay S] [--run NAME] [--runs-dir DIR] [--port P] [--seed S]
+#                [--viewer none|spawn|serve]  # the monitor always writes runs/<run>/monitor.rrd
 #                [--connect tcp/HOST:7447]   # only start actors, joined to that router
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 actors=2 scenario=highway policy=subgoal collect=lbb iterations=4 minutes=1.5 bc_minutes=3
-bc_steps=400 train_steps=250 schedule=sync delay=0.5 run="" runs_dir=runs port=7447 seed=0 connect=""
-usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; }
+bc_steps=400 train_steps=250 schedule=sync delay=0.5 run="" runs_dir=runs port=7447 seed=0 connect="" viewer=none
+usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --actors) actors=$2; shift 2 ;;
@@ -34,6 +35,7 @@ while [ $# -gt 0 ]; do
     --port) port=$2; shift 2 ;;
     --seed) seed=$2; shift 2 ;;
     --connect) connect=$2; shift 2 ;;
+    --viewer) viewer=$2; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "up.sh: unknown flag $1 (see --help)" >&2; exit 2 ;;
   esac
@@ -91,6 +93,7 @@ PY
     --runs-dir "$runs_dir"
   learner_pid=${pids[-1]}
   start overseer "$lfi" overseer --run "$run" --connect "$endpoint" --delay "$delay" --seed "$seed"
+  start monitor "$lfi" monitor --run "$run" --connect "$endpoint" --runs-dir "$runs_dir" --viewer "$viewer"
 else
   endpoint=$connect
   learner_pid=""

@@ -1,6 +1,7 @@
 """`deploy/up.sh`, the main job, on a tiny budget: it finishes by itself, and TERM leaves nothing running."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -41,9 +42,24 @@ def test_up_runs_a_tiny_experiment_to_completion(tmp_path):
     run = tmp_path / "tiny"
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [line["iteration"] for line in lines] == [0, 1] and all(line["actors"] == 2 for line in lines)
-    assert {p.name for p in (run / "logs").iterdir()} == {"router.log", "learner.log", "overseer.log", "actor-0.log", "actor-1.log"}
+    assert {p.name for p in (run / "logs").iterdir()} == {"router.log", "learner.log", "overseer.log", "monitor.log", "actor-0.log", "actor-1.log"}
     assert (run / "config.json").exists() and (run / "checkpoints" / "latest.pt").exists()
     assert ours(port) == []
+    # the monitor recorded the real run: both cars' trajectories and the live sub-goal distances
+    from rerun.chunk import RrdReader
+
+    distances: dict[str, list[float]] = {}
+    paths = set()
+    for chunk in RrdReader(run / "monitor.rrd").store().stream():
+        path = chunk.entity_path.lstrip("/")
+        paths.add(path)
+        if path.endswith("/subgoal_distance"):
+            values = chunk.to_record_batch().to_pydict().get("Scalars:scalars", [])
+            distances.setdefault(path, []).extend(v[0] for v in values if v is not None)
+    for car in ("car-0", "car-1"):
+        assert f"map/actors/{car}/trajectory" in paths, sorted(paths)
+        d = distances[f"actors/{car}/subgoal_distance"]
+        assert len(d) > 10 and all(math.isfinite(x) and x >= 0 for x in d)
 
 
 def test_term_stops_every_process_it_started(tmp_path):
@@ -53,7 +69,7 @@ def test_term_stops_every_process_it_started(tmp_path):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and "demonstrate for" not in (log.read_text() if log.exists() else ""):
             time.sleep(0.2)
-        assert len(ours(port)) == 4  # router, learner, overseer, actor
+        assert len(ours(port)) == 5  # router, learner, overseer, monitor, actor
         p.send_signal(signal.SIGTERM)
         out, _ = p.communicate(timeout=60)
         assert "stopping everything" in out
