@@ -109,8 +109,5 @@ class MetricsTracker:
         # A new episode starts under the policy; a takeover at its first step counts anew.
         self._previous_driver = None
 
-    def count_kept(self, mode: str, frames: int) -> None:
-        self._m.kept[mode] = self._m.kept.get(mode, 0) + frames
-
     def result(self) -> RolloutMetrics:
         return dataclasses.replace(self._m, kept=dict(self._m.kept))

@@ -222,19 +222,9 @@ class DrivingEnv(gym.Env):
 
     @property
     def ego_position(self) -> tuple[float, float]:
-        """World position of the ego vehicle, metres (for the monitor's map)."""
+        """World position of the ego vehicle, metres."""
         x, y = self._ego.position
         return float(x), float(y)
-
-    def lane_lines(self, samples_per_lane: int = 50) -> list[np.ndarray]:
-        """The road's lane centre lines as polylines of world points (for the monitor's map)."""
-        lines = []
-        for _from, tos in self._env.unwrapped.road.network.graph.items():
-            for _to, lanes in tos.items():
-                for lane in lanes:
-                    s = np.linspace(0.0, lane.length, samples_per_lane)
-                    lines.append(np.array([lane.position(si, 0.0) for si in s]))
-        return lines
 
     # -- internals -------------------------------------------------------------------
     @property
