@@ -123,6 +123,7 @@ class LearnerService:
         self.reports: list[ReportMessage] = []
         self.weights_bytes: bytes | None = None
         self.schedule_msg: ScheduleMessage | None = None
+        self.schedule_bytes: bytes | None = None
         self.lags: list[int] = []
         self.dropped_reports = 0
         self._last_metrics = 0.0
@@ -132,14 +133,8 @@ class LearnerService:
     def pump(self, timeout: float = 0.0) -> None:
         """Answer everything waiting: segments, weight and schedule queries, reports, liveliness."""
         self.ingest.serve_pending(self.store, self._on_segment, timeout=timeout)
-        for q, answer in ((self._weights_q, self.weights_bytes), (self._schedule_q, None)):
-            while (query := q.try_recv()) is not None:
-                with query:
-                    data = answer if q is self._weights_q else (encode_schedule(self.schedule_msg) if self.schedule_msg else None)
-                    if data is None:
-                        query.reply_err(b"nothing published yet")
-                    else:
-                        query.reply(query.key_expr, data)
+        _answer_latest(self._weights_q, self.weights_bytes)
+        _answer_latest(self._schedule_q, self.schedule_bytes)
         while (query := self._report_q.try_recv()) is not None:
             with query:
                 self._answer_report(query)
@@ -188,7 +183,8 @@ class LearnerService:
             iteration=iteration, phase=phase, version=version, minutes=minutes, collect=collect,
             k=b.k, m=b.m, m_post=b.post, demo_segment_steps=b.demo_segment_steps, continuous=continuous,
         )
-        put_reliable(self.session, self._schedule_key, encode_schedule(self.schedule_msg))
+        self.schedule_bytes = encode_schedule(self.schedule_msg)
+        put_reliable(self.session, self._schedule_key, self.schedule_bytes)
         log.info("schedule: iteration %d, %s (version %d, %.1f min, %s)", iteration, phase, version, minutes, collect)
 
     # -- the schedules ------------------------------------------------------------------
@@ -333,6 +329,16 @@ class LearnerService:
             **{f"lag/{k}": v for k, v in _lag_stats(self.lags).items()},
         }
         put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
+
+
+def _answer_latest(queryable, data: bytes | None) -> None:
+    """Answer every waiting query with the latest published message, or say there is none yet."""
+    while (query := queryable.try_recv()) is not None:
+        with query:
+            if data is None:
+                query.reply_err(b"nothing published yet")
+            else:
+                query.reply(query.key_expr, data)
 
 
 _ROLLOUT_FIELDS = {f.name for f in dataclasses.fields(RolloutMetrics)} - {"kept"}
