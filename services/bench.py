@@ -11,7 +11,8 @@ Prints one table per measurement (numbers go into the README):
 3. verdict round trip (state put → verdict received) p50/p99 ms, from (1)'s actors;
 4. ingest throughput: frames per second acknowledged durable, one shipper to the learner's
    ingest server and data set;
-5. aggregate steps/s with 1, 2 and 4 actors.
+5. aggregate steps/s with 1, 2 and 4 actors;
+6. actor steps/s with and without a monitor subscribed to everything.
 
 Everything runs on this machine over loopback, with real processes where the system has
 them. The policy is an untrained sub-goal network (inference costs the same).
@@ -123,7 +124,7 @@ class _Cluster:
                 p.kill()
 
 
-def cluster_drive(scenario: str, actors: int, minutes: float) -> dict:
+def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = False) -> dict:
     """A real cluster drives one sync iteration; per-actor steps/s and verdict round trips from their logs."""
     with tempfile.TemporaryDirectory() as d:
         c = _Cluster(Path(d), "bench")
@@ -137,6 +138,8 @@ def cluster_drive(scenario: str, actors: int, minutes: float) -> dict:
                 "--min-actors", str(actors), "--threads", "1",
             )
             c.start("overseer", "overseer", *common)
+            if monitor:
+                c.start("monitor", "monitor", *common, "--runs-dir", d)
             for i in range(actors):
                 c.start(f"actor-{i}", "actor", *common, "--runs-dir", d, "--id", f"car-{i}", "--seed", str(i), "--scenario", scenario)
             learner.wait(600)
@@ -299,13 +302,13 @@ def bench_command(
     minutes: Annotated[float, typer.Option(help="Simulated minutes each actor drives per measurement.")] = 1.0,
     scenarios: Annotated[list[str], typer.Option("--scenario", help="Scenarios for (1) (repeatable).")] = ["highway", "racetrack"],  # noqa: B006
     out: Annotated[str | None, typer.Option(help="Also write the results as JSON here.")] = None,
-    only: Annotated[list[str] | None, typer.Option(help="Run only these parts (repeatable): env, stack, weights, ingest, scaling.")] = None,
+    only: Annotated[list[str] | None, typer.Option(help="Run only these parts (repeatable): env, stack, weights, ingest, scaling, monitor.")] = None,
 ):
     """Measure the cost of the bus: steps/s vs one process, weight propagation, verdict round trip, ingest, scaling."""
     from common.logs import setup_logging
 
     setup_logging("bench", level="WARNING")
-    parts = set(only or ("env", "stack", "weights", "ingest", "scaling"))
+    parts = set(only or ("env", "stack", "weights", "ingest", "scaling", "monitor"))
     results: dict = {}
     if "env" in parts:
         typer.echo("(0) DrivingEnv steps/s, expert driving, 84x84x4 frames rendered")
@@ -343,5 +346,12 @@ def bench_command(
         c = cluster_drive(scenarios[0], n, minutes)
         results[f"scaling/{n}"] = c
         typer.echo(f"{n} | {c['aggregate_steps_per_s']:.1f} | " + ", ".join(f"{a['steps_per_s']:.1f}" for a in c["actors"]))
+    if "monitor" in parts:
+        typer.echo(f"\n(6) actor steps/s without and with a monitor subscribed, 2 actors, {scenarios[0]}")
+        typer.echo("monitor | per-actor steps/s | aggregate")
+        for with_monitor in (False, True):
+            c = cluster_drive(scenarios[0], 2, minutes, monitor=with_monitor)
+            results[f"monitor/{with_monitor}"] = c
+            typer.echo(f"{'yes' if with_monitor else 'no'} | " + ", ".join(f"{a['steps_per_s']:.1f}" for a in c["actors"]) + f" | {c['aggregate_steps_per_s']:.1f}")
     if out:
         Path(out).write_text(json.dumps(results, indent=2))
