@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job: a whole cluster on this machine — a Zenoh router, the learner, the
-# overseer, the monitor and N actors — running a bounded experiment (about 10 minutes on 2 cores)
+# overseer, the monitor and N actors — running a bounded experiment (about 3 minutes on 2 cores with the defaults)
 # that ends by itself and prints a per-iteration table. Everything lands in
 # runs/<run>/ (config.json, metrics.jsonl, dataset/, checkpoints/, spool/, logs/<service>.log).
 # Ctrl-C or TERM stops every process this script started.
