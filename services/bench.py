@@ -86,6 +86,7 @@ def in_process_steps_per_s(scenario: str, minutes: float) -> float:
 
     policy = LearnedPolicy(ModelSettings(policy="subgoal"))
     policy.update(to_named_tensors(policy.model, 0))
+    policy.track_subgoals(5)  # the same inference as an actor on the bus: ψ, φ̂_k, π and φ for the live distance
     env = DrivingEnv(WorldSettings(scenario=scenario, seed=100000))
     actor = Actor("bench", env, policy, LocalOverseerLink(Overseer(), "bench"), [Backtracker(BacktrackSettings(), lambda seg: None, "bench")])
     start = time.perf_counter()
