@@ -6,10 +6,11 @@ import signal
 
 
 from cluster_helpers import Cluster
+from factories import log_records
 from common import keys
 from common.bus import open_session
 from common.codec import decode_state
-from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
+from services.learner.dataset import SegmentStore
 from services.learner.experiment import ExperimentSettings, run_experiment
 from services.learner.learner import LearnerSettings
 
@@ -32,16 +33,6 @@ def actor_args(actor_id, seed=SEED):
 def segments(run_dir):
     with SegmentStore(run_dir / "dataset") as store:
         return {seg.segment_id: seg for seg in store.segments()}
-
-
-def records_in_log(run_dir) -> int:
-    """Records physically in the data set's log: a duplicate stored twice would show here."""
-    data, n, pos = (run_dir / "dataset" / LOG_NAME).read_bytes(), 0, 0
-    while pos < len(data):
-        _, length, _ = HEADER.unpack_from(data, pos)
-        pos += HEADER.size + length
-        n += 1
-    return n
 
 
 def metrics_lines(run_dir):
@@ -102,7 +93,7 @@ def test_a_killed_actor_is_dropped_rejoins_with_the_latest_weights_and_nothing_i
     assert [line["actors"] for line in lines][:2] == [2, 1] and lines[3]["actors"] == 2
     assert int(m.group(1)) >= 2  # the weights current when it came back, not those it died with
     stored = segments(run_dir)
-    assert records_in_log(run_dir) == len(stored)  # nothing stored twice
+    assert log_records(run_dir / "dataset") == len(stored)  # nothing stored twice
     for actor in ("car-0", "car-1"):
         assert not any((run_dir / "spool" / actor).glob("*.seg"))  # everything cut was acknowledged
     assert {s.actor_id for s in stored.values()} == {"car-0", "car-1"}
@@ -124,7 +115,7 @@ def test_learner_stopped_mid_iteration_resumes_from_disk_and_spooled_segments_ar
     run_dir = c.runs_dir / "restart"
     stored = segments(run_dir)
     assert waiting > 0 and before < set(stored)
-    assert records_in_log(run_dir) == len(stored)
+    assert log_records(run_dir / "dataset") == len(stored)
     assert not any(spool.glob("*.seg"))
     assert [line["iteration"] for line in metrics_lines(run_dir)] == [0, 1, 2]
 

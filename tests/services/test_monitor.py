@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import threading
 from collections import defaultdict
 
 import numpy as np
+
 import pytest
 import zenoh
 from rerun.chunk import RrdReader
@@ -241,16 +243,16 @@ def test_metric_names_become_entity_paths():
     assert service_metric_path("actor", "car:0", "odd name") == "metrics/actor/car\\:0/odd\\ name"
 
 
+@pytest.mark.skipif(sys.platform in ("darwin", "win32"), reason="a native window can always open there")
 def test_viewer_settings_and_spawn_without_a_display(tmp_path, monkeypatch):
     with pytest.raises(ValueError):
         ViewerSettings("window")
     with pytest.raises(ValueError):
         ViewerSettings("connect")
-    assert not has_display({}) or not __import__("sys").platform.startswith("linux")
+    assert not has_display({})
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    if has_display():
-        pytest.skip("this platform always has a display")
+    assert not has_display()
     with pytest.raises(ViewerError, match="no display"):
         open_recording("r", tmp_path / "r" / "monitor.rrd", ViewerSettings("spawn"))
 

@@ -9,58 +9,20 @@ learner, a re-sent spool, garbage on the ingest key).
 import shutil
 import threading
 
-import numpy as np
 import pytest
 import zenoh
 
 from common import keys
 from common.bus import open_session
 from common.codec import CodecError, encode_ack, encode_segment
-from common.segment import Segment
 from services.actor.shipper import SPOOL_SUFFIX, SegmentShipper, ShipperSettings, SpoolError, spool_name
-from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
+from services.learner.dataset import SegmentStore
 from services.learner.ingest import IngestServer
+from factories import log_records, make_segment
 from zenoh_helpers import RouterThread, wait_until
 
 RUN = "ship-test"
-STACK, H, W = 3, 6, 5
 FAST = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.2)
-
-
-def make_segment(i: int, n: int = 10, hw: tuple[int, int] = (H, W)) -> Segment:
-    rng = np.random.default_rng(i)
-    labelled = rng.random(n) < 0.5
-    labelled[0] = True
-    episode, first = i // 7, 50 * i
-    return Segment(
-        segment_id=f"car-{i % 3}/{episode}/{first}",
-        actor_id=f"car-{i % 3}",
-        episode=episode,
-        mode="lbb",
-        stack=STACK,
-        steps=np.arange(first, first + n, dtype=np.int64),
-        frames=rng.integers(0, 256, (STACK - 1 + n, *hw), dtype=np.uint8),
-        speed=rng.uniform(0, 30, n).astype(np.float32),
-        command=rng.integers(0, 3, n).astype(np.int8),
-        action=np.stack([rng.uniform(-1, 1, n), rng.integers(0, 2, n)], axis=1).astype(np.float32),
-        label=np.stack([rng.uniform(-1, 1, n), rng.integers(0, 2, n)], axis=1).astype(np.float32),
-        labelled=labelled,
-        backtracked=labelled & (rng.random(n) < 0.3),
-        driver=rng.integers(0, 2, n).astype(np.uint8),
-        policy_version=np.full(n, i, dtype=np.int64),
-        sim_time=np.arange(n) * 0.25,
-        distance=np.arange(n) * 2.0,
-    )
-
-
-def log_records(dataset_dir) -> int:
-    """Records in the data set's log file: a duplicate would be a second record, even though a reopen hides it."""
-    data, count, pos = (dataset_dir / LOG_NAME).read_bytes(), 0, 0
-    while pos < len(data):
-        _, length, _ = HEADER.unpack_from(data, pos)
-        pos += HEADER.size + length
-        count += 1
-    return count
 
 
 def next_query(queryable, timeout: float = 5.0) -> zenoh.Query:

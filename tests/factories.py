@@ -1,0 +1,55 @@
+"""Test data shared by the test modules: small random segments and a reader of the data set's log.
+
+Imported as ``factories`` (tests/conftest.py's folder is on sys.path)."""
+
+import numpy as np
+
+from common.segment import Segment
+from services.learner.dataset import HEADER, LOG_NAME
+
+STACK, H, W = 3, 6, 5
+
+
+def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, int] = (H, W)) -> Segment:
+    """Segment i of actor "car-<i % 3>"; frames random, so any frame mix-up shows."""
+    rng = np.random.default_rng(i if seed is None else seed)
+    if labelled is None:
+        labelled = rng.random(n) < 0.5
+        labelled[0] = True
+    labelled = np.asarray(labelled, dtype=bool)
+    n = len(labelled)
+    episode, first = i // 7, 50 * i
+    return Segment(
+        segment_id=f"car-{i % 3}/{episode}/{first}",
+        actor_id=f"car-{i % 3}",
+        episode=episode,
+        mode="lbb",
+        stack=STACK,
+        steps=np.arange(first, first + n, dtype=np.int64),
+        frames=rng.integers(0, 256, (STACK - 1 + n, *hw), dtype=np.uint8),
+        speed=rng.uniform(0, 30, n).astype(np.float32),
+        command=rng.integers(0, 3, n).astype(np.int8),
+        action=np.stack([rng.uniform(-1, 1, n), rng.integers(0, 2, n)], axis=1).astype(np.float32),
+        label=np.stack([rng.uniform(-1, 1, n), rng.integers(0, 2, n)], axis=1).astype(np.float32),
+        labelled=labelled,
+        backtracked=labelled & (rng.random(n) < 0.3),
+        driver=rng.integers(0, 2, n).astype(np.uint8),
+        policy_version=np.full(n, i, dtype=np.int64),
+        sim_time=np.arange(n) * 0.25,
+        distance=np.arange(n) * 2.0,
+    )
+
+
+def record_offsets(path) -> list[int]:
+    """Where each record of an undamaged log starts (and where the file ends)."""
+    data, out, pos = path.read_bytes(), [], 0
+    while pos < len(data):
+        out.append(pos)
+        _, length, _ = HEADER.unpack_from(data, pos)
+        pos += HEADER.size + length
+    return out + [pos]
+
+
+def log_records(dataset_dir) -> int:
+    """Records physically in a data set's log file: a duplicate would be a second record, even though a reopen hides it."""
+    return len(record_offsets(dataset_dir / LOG_NAME)) - 1
