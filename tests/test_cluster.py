@@ -76,7 +76,9 @@ def test_one_actor_on_the_bus_builds_the_same_data_set_as_one_process(tmp_path):
 
 def test_a_killed_actor_is_dropped_rejoins_with_the_latest_weights_and_nothing_is_lost(tmp_path):
     with Cluster(tmp_path, "kill") as c:
-        c.start("learner", "learner", *learner_args(4, 0.5, 0.2, "--min-actors", "2"))
+        # 6 iterations of 1 simulated minute: the restarted actor (about 1.5 s to start)
+        # must find the run still going however fast this machine drives.
+        c.start("learner", "learner", *learner_args(6, 1.0, 0.2, "--min-actors", "2"))
         c.start("overseer", "overseer", "--seed", str(SEED))
         c.start("a0", "actor", *actor_args("car-0", 1))
         c.start("a1", "actor", *actor_args("car-1", 2))
@@ -89,8 +91,8 @@ def test_a_killed_actor_is_dropped_rejoins_with_the_latest_weights_and_nothing_i
         assert c.wait("learner", 180) == 0
     run_dir = c.runs_dir / "kill"
     lines = metrics_lines(run_dir)
-    assert [line["iteration"] for line in lines] == [0, 1, 2, 3]
-    assert [line["actors"] for line in lines][:2] == [2, 1] and lines[3]["actors"] == 2
+    assert [line["iteration"] for line in lines] == [0, 1, 2, 3, 4, 5]
+    assert [line["actors"] for line in lines][:2] == [2, 1] and lines[-1]["actors"] == 2
     assert int(m.group(1)) >= 2  # the weights current when it came back, not those it died with
     stored = segments(run_dir)
     assert log_records(run_dir / "dataset") == len(stored)  # nothing stored twice
@@ -125,7 +127,7 @@ def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_pat
 
     run = "junk"
     with Cluster(tmp_path, run) as c:
-        c.start("learner", "learner", *learner_args(2, 0.4, 0.2))
+        c.start("learner", "learner", *learner_args(3, 1.0, 0.2))  # long enough to still be up for the garbage
         c.start("overseer", "overseer", "--seed", str(SEED))
         c.start("a0", "actor", *actor_args("car-0", 1))
         c.wait_for_log("a0", r"iteration 0: drive for", 120)
@@ -157,7 +159,7 @@ def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_pat
     assert logs["a0"].count("dropped a schedule") == 2
     assert "dropped a report" in logs["learner"]
     assert logs["learner"].count("refused") + logs["learner"].count("rejected") >= 2
-    assert [line["iteration"] for line in metrics_lines(c.runs_dir / run)] == [0, 1]
+    assert [line["iteration"] for line in metrics_lines(c.runs_dir / run)] == [0, 1, 2]
 
 
 def test_async_schedule_keeps_actors_driving_and_counts_policy_lag(tmp_path):
