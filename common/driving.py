@@ -17,6 +17,14 @@ import numpy as np
 
 COMMAND_FOLLOW, COMMAND_LEFT, COMMAND_RIGHT = 0, 1, 2
 COMMAND_NAMES = ("follow", "left", "right")
+"""The highway-env world's commands: follow the lane, change lane left or right."""
+
+TRUCK_PATH, TRUCK_PEDESTRIAN, TRUCK_CONFRONT, TRUCK_CROSS = 0, 1, 2, 3
+TRUCK_COMMAND_NAMES = ("path", "pedestrian", "confront", "cross")
+"""The truck's commands (the paper's four): follow the path, follow a pedestrian walking
+ahead, avoid a pedestrian walking towards the truck, avoid one crossing its path."""
+MAX_COMMANDS = 4
+"""Commands the messages accept (the largest backend's)."""
 
 DRIVER_POLICY, DRIVER_EXPERT = 0, 1
 DRIVER_NAMES = ("policy", "expert")

@@ -32,7 +32,9 @@ class ExpertSettings:
     brake_ttc_s: float = 3.0
     """Brake when time-to-collision with the car ahead drops below this, s."""
     brake_headway_s: float = 0.8
-    """Brake when the gap ahead is shorter than this many seconds of travel (plus 2 m)."""
+    """Brake when the gap ahead is shorter than this many seconds of travel (plus `brake_gap_m`)."""
+    brake_gap_m: float = 2.0
+    """Standstill gap the expert keeps to what is ahead, m."""
 
 
 class Expert:
@@ -63,6 +65,6 @@ class Expert:
 
     def brake(self, f: Features) -> float:
         s = self.settings
-        too_close = f.gap < 2.0 + s.brake_headway_s * f.speed
+        too_close = f.gap < s.brake_gap_m + s.brake_headway_s * f.speed
         return 1.0 if (f.ttc < s.brake_ttc_s or too_close) else 0.0
 

@@ -79,6 +79,23 @@ class OverseerSettings:
     seed: int = 0
 
 
+def overseer_profile(name: str) -> OverseerSettings:
+    """Scale-dependent defaults per kind of vehicle: `car` (highway-env, metres of a real
+    road) or `truck` (the 1/10-scale truck among pedestrians, simulated or real)."""
+    if name == "car":
+        return OverseerSettings()
+    if name == "truck":
+        return OverseerSettings(
+            danger=DangerSettings(ttc_s=1.5, min_gap_m=0.5, side_margin_m=0.2),
+            expert=ExpertSettings(brake_ttc_s=2.0, brake_headway_s=0.8, brake_gap_m=0.6),
+            handback_clearance_m=0.6,
+        )
+    raise ValueError(f"unknown overseer profile {name!r}; choose one of {OVERSEER_PROFILES}")
+
+
+OVERSEER_PROFILES = ("car", "truck")
+
+
 def judge_danger(f: Features, s: DangerSettings, dt: float) -> str | None:
     """p_c: why step `f` is dangerous ("departure", "collision"), or None if it is safe.
 
