@@ -148,6 +148,12 @@ def put_reliable(session: zenoh.Session, key: str, payload: bytes, *, express: b
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=express, priority=priority)
 
 
+def put_latest(session: zenoh.Session, key: str, payload: bytes, *, express: bool = False) -> None:
+    """Put that never waits: under congestion Zenoh drops it (telemetry where only the
+    newest matters - camera frames, a real-time vehicle's states)."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, express=express)
+
+
 # -- liveliness ---------------------------------------------------------------------------
 
 

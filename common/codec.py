@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from common.driving import ActionError, Features, Verdict, validate_action
+from common.driving import MAX_COMMANDS, ActionError, Features, Verdict, validate_action
 from common.segment import Segment
 
 SCHEMA_VERSION = 1
@@ -47,6 +47,9 @@ MAX_MESSAGE_BYTES = {
     "weights": 256 * 1024 * 1024,
     "schedule": 64 * 1024,
     "report": 64 * 1024,
+    "camera": 2 * 1024 * 1024,
+    "road": 4 * 1024 * 1024,
+    "summary": 64 * 1024,
 }
 """Largest payload accepted (and produced) per message kind, bytes."""
 
@@ -61,6 +64,8 @@ MAX_TEXT_CHARS = 1024
 MAX_EXTRA_ITEMS = 64
 MAX_METRIC_ITEMS = 256
 MAX_WEIGHT_TENSORS = 1024
+MAX_ROAD_POINTS = 200_000
+MAX_ROAD_LINES = 4096
 
 SEGMENT_MODES = ("demo", "col", "lbb")
 """Collection modes a segment may name (the actor's backtracker defines them)."""
@@ -730,3 +735,168 @@ def encode_report(report: ReportMessage) -> bytes:
 @_on_receipt("report")
 def decode_report(data: bytes) -> ReportMessage:
     return _report_from_body(_unpack(data, "report", ("actor_id", "iteration", "phase", "segments", "metrics")))
+
+
+# -- camera frames (actor -> monitor) -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraMessage:
+    """One camera frame of one actor, for `actor/<id>/camera` (a downsampled stream)."""
+
+    actor_id: str
+    episode: int
+    step: int
+    sim_time: float
+    command: int
+    """c_t of the step the frame shows."""
+    driver: int
+    """Who drives that step: DRIVER_POLICY or DRIVER_EXPERT."""
+    frame: np.ndarray
+    """(height, width) uint8 grayscale, the newest frame of the observation."""
+
+
+_CAMERA_FIELDS = ("actor_id", "episode", "step", "sim_time", "command", "driver", "frame")
+
+
+def _camera_from_body(body: dict) -> CameraMessage:
+    actor_id = _ident(body["actor_id"], "camera.actor_id")
+    where = f"camera of {actor_id}"
+    return CameraMessage(
+        actor_id=actor_id,
+        episode=_int(body["episode"], f"{where}.episode", lo=0),
+        step=_int(body["step"], f"{where}.step", lo=0),
+        sim_time=_float(body["sim_time"], f"{where}.sim_time"),
+        command=_int(body["command"], f"{where}.command", lo=0, hi=MAX_COMMANDS - 1),
+        driver=_int(body["driver"], f"{where}.driver", lo=0, hi=1),
+        frame=decode_array(body["frame"], f"{where}.frame", dtype="uint8", ndim=2, max_shape=(MAX_FRAME_SIDE, MAX_FRAME_SIDE)),
+    )
+
+
+def encode_camera(msg: CameraMessage) -> bytes:
+    body = dict(dataclasses.asdict(msg), frame=encode_array(np.asarray(msg.frame)))
+    checked = _camera_from_body(body)
+    return _pack("camera", dict(dataclasses.asdict(checked), frame=encode_array(checked.frame)))
+
+
+@_on_receipt("camera")
+def decode_camera(data: bytes) -> CameraMessage:
+    return _camera_from_body(_unpack(data, "camera", _CAMERA_FIELDS))
+
+
+# -- the road's static lines (actor -> monitor) -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RoadMessage:
+    """The lines of the road an actor drives, in the map frame of its `Features.x/y`, for `actor/<id>/road`."""
+
+    actor_id: str
+    scenario: str
+    """Names the road: actors on the same scenario share one drawing."""
+    lines: tuple
+    """Polylines, each an (n >= 2, 2) float32 array of x, y in metres."""
+
+
+def _road_from_body(body: dict) -> RoadMessage:
+    actor_id = _ident(body["actor_id"], "road.actor_id")
+    where = f"road of {actor_id}"
+    scenario = _ident(body["scenario"], f"{where}.scenario")
+    points = decode_array(body["points"], f"{where}.points", dtype="float32", ndim=2, max_shape=(MAX_ROAD_POINTS, 2))
+    lengths = decode_array(body["lengths"], f"{where}.lengths", dtype="int64", ndim=1, max_shape=(MAX_ROAD_LINES,))
+    if points.shape[1:] != (2,):
+        raise CodecError(f"{where}.points: expected shape (n, 2), got {list(points.shape)}")
+    if not np.all(np.isfinite(points)):
+        raise CodecError(f"{where}.points: not all finite")
+    if np.any(lengths < 2) or int(lengths.sum()) != len(points):
+        raise CodecError(f"{where}.lengths: each line needs >= 2 points and they must add up to {len(points)}")
+    cuts = np.cumsum(lengths)[:-1]
+    return RoadMessage(actor_id=actor_id, scenario=scenario, lines=tuple(np.split(points, cuts)))
+
+
+def encode_road(msg: RoadMessage) -> bytes:
+    lines = [np.asarray(line, dtype=np.float32) for line in msg.lines]
+    points = np.concatenate(lines) if lines else np.zeros((0, 2), np.float32)
+    lengths = np.asarray([len(line) for line in lines], dtype=np.int64)
+    body = {"actor_id": msg.actor_id, "scenario": msg.scenario, "points": encode_array(points), "lengths": encode_array(lengths)}
+    _road_from_body(body)
+    return _pack("road", body)
+
+
+@_on_receipt("road")
+def decode_road(data: bytes) -> RoadMessage:
+    return _road_from_body(_unpack(data, "road", ("actor_id", "scenario", "points", "lengths")))
+
+
+# -- segment summaries (learner -> monitor) ----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SummaryMessage:
+    """What one stored segment holds, without its frames, for `learner/segments`."""
+
+    segment_id: str
+    actor_id: str
+    episode: int
+    mode: str
+    first_step: int
+    last_step: int
+    labelled: int
+    """Steps with a label (what training samples)."""
+    expert: int
+    """Labelled steps the expert drove."""
+    backtracked: int
+    """Labelled steps relabelled by backtracking."""
+    policy_version: int
+    """Newest weights version that drove a step of the segment."""
+    dataset_frames: int
+    """Labelled frames in the data set once this segment joined it."""
+
+
+_SUMMARY_FIELDS = tuple(f.name for f in dataclasses.fields(SummaryMessage))
+
+
+def _summary_from_body(body: dict) -> SummaryMessage:
+    segment_id = _ident(body["segment_id"], "summary.segment_id")
+    where = f"summary of {segment_id}"
+    mode = _text(body["mode"], f"{where}.mode", max_chars=16)
+    if mode not in SEGMENT_MODES:
+        raise CodecError(f"{where}.mode: {mode!r} is not one of {SEGMENT_MODES}")
+    counts = {n: _int(body[n], f"{where}.{n}", lo=0) for n in ("first_step", "last_step", "labelled", "expert", "backtracked", "dataset_frames")}
+    if counts["last_step"] < counts["first_step"]:
+        raise CodecError(f"{where}: last_step before first_step")
+    return SummaryMessage(
+        segment_id=segment_id,
+        actor_id=_ident(body["actor_id"], f"{where}.actor_id"),
+        episode=_int(body["episode"], f"{where}.episode", lo=0),
+        mode=mode,
+        policy_version=_int(body["policy_version"], f"{where}.policy_version", lo=-1),
+        **counts,
+    )
+
+
+def summarize_segment(seg: Segment, dataset_frames: int) -> SummaryMessage:
+    """The summary of a stored segment."""
+    labelled = np.asarray(seg.labelled, dtype=bool)
+    return SummaryMessage(
+        segment_id=seg.segment_id,
+        actor_id=seg.actor_id,
+        episode=int(seg.episode),
+        mode=seg.mode,
+        first_step=int(seg.steps[0]),
+        last_step=int(seg.steps[-1]),
+        labelled=int(labelled.sum()),
+        expert=int((labelled & (np.asarray(seg.driver) == 1)).sum()),
+        backtracked=int((labelled & np.asarray(seg.backtracked, dtype=bool)).sum()),
+        policy_version=int(np.max(seg.policy_version)),
+        dataset_frames=int(dataset_frames),
+    )
+
+
+def encode_summary(msg: SummaryMessage) -> bytes:
+    return _pack("summary", dataclasses.asdict(_summary_from_body(dataclasses.asdict(msg))))
+
+
+@_on_receipt("summary")
+def decode_summary(data: bytes) -> SummaryMessage:
+    return _summary_from_body(_unpack(data, "summary", _SUMMARY_FIELDS))

@@ -53,6 +53,16 @@ def actor_state(run: str, actor_id: str) -> str:
     return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/state"
 
 
+def actor_camera(run: str, actor_id: str) -> str:
+    """``lfi/<run>/actor/<id>/camera``: a downsampled stream of the actor's camera frames (to the monitor; dropped under load)."""
+    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/camera"
+
+
+def actor_road(run: str, actor_id: str) -> str:
+    """``lfi/<run>/actor/<id>/road``: the static lines of the road the actor drives (put at start; a queryable answers late monitors)."""
+    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/road"
+
+
 def overseer_command(run: str, actor_id: str) -> str:
     """``lfi/<run>/overseer/<id>/command``: the overseer's verdicts for actor ``<id>``."""
     return f"{_root(run)}/overseer/{validate_name(actor_id, 'actor id')}/command"
@@ -78,6 +88,11 @@ def learner_report(run: str) -> str:
     return f"{_root(run)}/learner/report"
 
 
+def learner_segments(run: str) -> str:
+    """``lfi/<run>/learner/segments``: a summary of each segment the learner stored (to the monitor; no frames)."""
+    return f"{_root(run)}/learner/segments"
+
+
 def metrics(run: str, role: str, ident: str) -> str:
     """``lfi/<run>/<role>/<id>/metrics``."""
     return f"{_root(run)}/{validate_name(role, 'role')}/{validate_name(ident, 'id')}/metrics"
@@ -94,6 +109,16 @@ def alive(run: str, role: str, ident: str) -> str:
 def all_actor_states(run: str) -> str:
     """``lfi/<run>/actor/*/state``."""
     return f"{_root(run)}/actor/*/state"
+
+
+def all_actor_cameras(run: str) -> str:
+    """``lfi/<run>/actor/*/camera``."""
+    return f"{_root(run)}/actor/*/camera"
+
+
+def all_actor_roads(run: str) -> str:
+    """``lfi/<run>/actor/*/road``."""
+    return f"{_root(run)}/actor/*/road"
 
 
 def all_alive(run: str) -> str:
@@ -120,7 +145,12 @@ def parse_alive(run: str, key: str) -> tuple[str, str]:
 
 def parse_actor_state(run: str, key: str) -> str:
     """The actor id of an ``lfi/<run>/actor/<id>/state`` key; KeyNameError for any other key."""
-    prefix = f"{_root(run)}/actor/"
-    if not (key.startswith(prefix) and key.endswith("/state")):
-        raise KeyNameError(f"{key!r} is not an actor state key {prefix}<id>/state")
-    return validate_name(key[len(prefix) : -len("/state")], "actor id")
+    return parse_actor_key(run, key, "state")
+
+
+def parse_actor_key(run: str, key: str, what: str) -> str:
+    """The actor id of an ``lfi/<run>/actor/<id>/<what>`` key; KeyNameError for any other key."""
+    prefix, suffix = f"{_root(run)}/actor/", f"/{what}"
+    if not (key.startswith(prefix) and key.endswith(suffix)):
+        raise KeyNameError(f"{key!r} is not an actor {what} key {prefix}<id>{suffix}")
+    return validate_name(key[len(prefix) : -len(suffix)], "actor id")

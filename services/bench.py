@@ -78,7 +78,7 @@ def in_process_steps_per_s(scenario: str, minutes: float) -> float:
     from common.models import ModelSettings
     from services.actor.actor import Actor, LocalOverseerLink
     from services.actor.backtracker import BacktrackSettings, Backtracker
-    from services.actor.highway import DrivingEnv, WorldSettings
+    from services.actor.highway import WorldSettings, highway_vehicle
     from services.actor.policies import LearnedPolicy
     from services.overseer.overseer import Overseer
 
@@ -87,12 +87,12 @@ def in_process_steps_per_s(scenario: str, minutes: float) -> float:
     policy = LearnedPolicy(ModelSettings(policy="subgoal"))
     policy.update(to_named_tensors(policy.model, 0))
     policy.track_subgoals(5)  # the same inference as an actor on the bus: ψ, φ̂_k, π and φ for the live distance
-    env = DrivingEnv(WorldSettings(scenario=scenario, seed=100000))
-    actor = Actor("bench", env, policy, LocalOverseerLink(Overseer(), "bench"), [Backtracker(BacktrackSettings(), lambda seg: None, "bench")])
+    vehicle = highway_vehicle(WorldSettings(scenario=scenario, seed=100000))
+    actor = Actor("bench", vehicle, policy, LocalOverseerLink(Overseer(), "bench"), [Backtracker(BacktrackSettings(), lambda seg: None, "bench")])
     start = time.perf_counter()
     metrics = actor.run(minutes * 60)
     elapsed = time.perf_counter() - start
-    env.close()
+    vehicle.disconnect()
     return metrics.steps / elapsed
 
 

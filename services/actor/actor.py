@@ -6,16 +6,19 @@ policy's action meanwhile (so the overseer's round trip overlaps with inference)
 executes the expert's action instead when the verdict says takeover, records the
 step in each adder (`Backtracker`), and keeps the metrics::
 
-    actor = Actor("car-0", env, policy, LocalOverseerLink(overseer, "car-0"), [backtracker])
+    actor = Actor("car-0", highway_vehicle(world), policy, LocalOverseerLink(overseer, "car-0"), [backtracker])
     metrics = actor.run(seconds=180)
 
+The vehicle is any `Vehicle` backend (highway-env, the pybullet truck, the real truck).
 The overseer link is the only thing that differs between one process and the bus:
-`send(episode, features)` then `receive(episode, step) -> Verdict`.
+`send(episode, features)` then `receive(episode, step) -> Verdict` (lockstep), or
+`latest(episode)` (real time: the newest verdict wins and the loop never waits).
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
@@ -25,6 +28,7 @@ from common.driving import DRIVER_EXPERT, DRIVER_POLICY, Features, Verdict, vali
 from common.metrics import MetricsTracker, RolloutMetrics
 from services.actor.backtracker import Backtracker, Step
 from services.actor.noise import SteeringNoise
+from services.actor.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -38,9 +42,19 @@ class Policy(Protocol):
 
 
 class OverseerLink(Protocol):
+    """The overseer as the actor sees it.
+
+    Lockstep: `send` a step's features, then `receive` that step's verdict (waits).
+    Real time: `send`, then take the `latest` verdict that has arrived for the episode,
+    whatever its step (never waits); `silent_s` says how long ago one last arrived."""
+
     def send(self, episode: int, features: Features, demonstrate: bool = False) -> None: ...
 
     def receive(self, episode: int, step: int) -> Verdict: ...
+
+    def latest(self, episode: int) -> Verdict | None: ...
+
+    def silent_s(self) -> float: ...
 
 
 class LocalOverseerLink:
@@ -59,6 +73,33 @@ class LocalOverseerLink:
             raise RuntimeError(f"no verdict for episode {episode} step {step}")
         return v
 
+    def latest(self, episode: int) -> Verdict | None:
+        v = self._verdict
+        return v if v is not None and v.episode == episode else None
+
+    def silent_s(self) -> float:
+        return 0.0
+
+
+class RealTimeClock:
+    """A fixed control rate: `wait()` sleeps until the next tick. A step that overran
+    its tick is not made up for (ticks are skipped and counted), so a slow step never
+    turns into a burst of fast ones."""
+
+    def __init__(self, hz: float, now: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        self.period, self.now, self.sleep = 1.0 / hz, now, sleep
+        self.next_tick = now() + self.period
+        self.overruns = 0
+
+    def wait(self) -> None:
+        t = self.now()
+        if t > self.next_tick:
+            missed = int((t - self.next_tick) / self.period) + 1
+            self.overruns += missed
+            self.next_tick += missed * self.period
+        self.sleep(max(0.0, self.next_tick - self.now()))
+        self.next_tick += self.period
+
 
 class Actor:
     """Drives one vehicle under oversight; see the module docstring."""
@@ -66,16 +107,17 @@ class Actor:
     def __init__(
         self,
         actor_id: str,
-        env,
+        vehicle: Vehicle,
         policy: Policy,
         overseer: OverseerLink,
         adders: Sequence[Backtracker] = (),
         on_step: Callable[[dict], None] | None = None,
         between_steps: Callable[[], None] | None = None,
         demonstration: SteeringNoise | None = None,
+        silence_s: float = 0.4,
     ):
         self.actor_id = actor_id
-        self.env = env
+        self.vehicle = vehicle
         self.policy = policy
         self.overseer = overseer
         self.adders = list(adders)
@@ -86,31 +128,49 @@ class Actor:
         self.demonstration = demonstration
         """Set while the expert demonstrates: it drives every step, its steering perturbed
         by this noise (labels keep its clean action)."""
+        self.silence_s = silence_s
+        """Real time only: with no verdict for this long the vehicle is stopped and the
+        episode ends ("overseer_silent"); the next one starts once the overseer answers."""
         self.metrics = MetricsTracker()
+        self.clock: RealTimeClock | None = None
 
     def run(self, seconds: float) -> RolloutMetrics:
-        """Drive whole episodes until `seconds` of simulated time have passed; the last is cut short."""
+        """Drive whole episodes until `seconds` of driving time have passed; the last is cut short."""
         driven = 0.0
         while driven < seconds - 1e-9:
             driven += self.run_episode(max_seconds=seconds - driven)
         return self.metrics.result()
 
     def run_episode(self, max_seconds: float = float("inf")) -> float:
-        """One episode (or its first `max_seconds`); returns the simulated seconds driven."""
-        obs, info = self.env.reset()
-        episode = self.env.episode
-        features: Features = info["features"]
+        """One episode (or its first `max_seconds`); returns the seconds driven.
+
+        A real-time vehicle starts an episode only once the overseer has answered its
+        first step (it stands braked until then), then keeps its control rate."""
+        ob = self.vehicle.start_episode()
+        episode = self.vehicle.episode
+        features: Features = ob.features
         for adder in self.adders:
             adder.add_first(episode)
         if hasattr(self.policy, "reset"):
             self.policy.reset()
+        realtime = self.vehicle.realtime
         start_time, reason = features.sim_time, None
         while True:
             if self.between_steps is not None:
                 self.between_steps()
             self.overseer.send(episode, features, demonstrate=self.demonstration is not None)
-            policy_action = validate_action(self.policy.act(obs))
-            verdict = self.overseer.receive(episode, features.step)
+            policy_action = validate_action(self.policy.act(ob.policy_input()))
+            if not realtime or features.step == 0:
+                verdict = self.overseer.receive(episode, features.step)
+                if realtime:
+                    self.clock = RealTimeClock(self.vehicle.control_hz)
+            else:
+                verdict = self.overseer.latest(episode)
+                if verdict is None or self.overseer.silent_s() > self.silence_s:
+                    self.vehicle.stop()
+                    reason = "overseer_silent"
+                    log.warning("%s: no verdict for %.2f s; stopped the vehicle, episode %d ends", self.actor_id, self.overseer.silent_s(), episode)
+                    break
             expert_action = None
             if verdict.takeover:
                 action, driver = validate_action(verdict.action), DRIVER_EXPERT
@@ -118,11 +178,12 @@ class Actor:
                     expert_action, action = action, validate_action(self.demonstration.apply(action))
             else:
                 action, driver = policy_action, DRIVER_POLICY
+            applied = self.vehicle.send_action(action)
             step = Step(
                 step=features.step,
-                frames=obs["frames"],
-                speed=float(obs["speed"]),
-                command=int(obs["command"]),
+                frames=ob.frames,
+                speed=float(ob.speed),
+                command=int(ob.command),
                 action=action,
                 driver=driver,
                 policy_version=int(self.policy.version),
@@ -132,19 +193,23 @@ class Actor:
             )
             for adder in self.adders:
                 adder.add(step)
-            obs, _, terminated, truncated, info = self.env.step(action)
-            after: Features = info["features"]
+            if self.clock is not None:
+                self.clock.wait()
+            ob = self.vehicle.get_observation()
+            after: Features = ob.features
             self.metrics.observe(driver, after.distance - features.distance, after.sim_time - features.sim_time)
             if self.on_step is not None:
-                self.on_step({"step": step, "features": features, "verdict": verdict, "policy_action": policy_action})
+                self.on_step({"step": step, "features": features, "verdict": verdict, "policy_action": policy_action, "applied": applied, "observation": ob})
             features = after
-            if terminated or truncated:
-                reason = info["end_reason"]
+            if ob.end_reason is not None:
+                reason = ob.end_reason
                 break
             if features.sim_time - start_time >= max_seconds - 1e-9:
                 break
         if reason in ("crash", "departure"):
             log.info("%s: episode %d ended in a %s despite the overseer at t=%.1fs", self.actor_id, episode, reason, features.sim_time)
+        if realtime:
+            self.vehicle.stop()
         self.metrics.end_episode(reason)
         for adder in self.adders:
             adder.reset()

@@ -79,8 +79,12 @@ def actor_command(
     run: Annotated[str, typer.Option(help="Run name: the key space lfi/<run> and the folder runs/<run>.")] = "default",
     actor_id: Annotated[str, typer.Option("--id", help="This actor's id (unique within the run).")] = "car-0",
     seed: Annotated[int, typer.Option(help="World seed of this actor (give each actor its own).")] = 0,
-    scenario: Annotated[str, typer.Option(help="highway or racetrack.")] = "highway",
-    traffic: Annotated[int | None, typer.Option(help="Other vehicles (default: highway 20, racetrack 0).")] = None,
+    backend: Annotated[str, typer.Option(help="What this actor drives: highway (highway-env), truck-sim (the pybullet truck) or truck (the real one).")] = "highway",
+    scenario: Annotated[str, typer.Option(help="highway backend: highway or racetrack.")] = "highway",
+    traffic: Annotated[int | None, typer.Option(help="highway backend: other vehicles (default: highway 20, racetrack 0).")] = None,
+    truck_scenario: Annotated[str, typer.Option(help="truck-sim: mixed (each episode one of the four commands) or path, pedestrian, confront, cross.")] = "mixed",
+    settings_file: Annotated[str | None, typer.Option("--settings", help="truck: the truck's TOML settings (ports, calibration, cameras; see deploy/truck.example.toml).")] = None,
+    realtime: Annotated[bool, typer.Option(help="Drive on the wall clock at a fixed control rate, never waiting for the network (always on for the real truck).")] = False,
     policy: Annotated[str, typer.Option(help="Policy kind of the run's weights: branched or subgoal.")] = "subgoal",
     runs_dir: Annotated[str, typer.Option(help="Where runs/<run>/spool/<id> (unacknowledged segments) lives.")] = "runs",
     connect: bus.ConnectOption = None,
@@ -93,13 +97,20 @@ def actor_command(
     from common.process import stop_on_signals
 
     setup_logging("actor", actor_id)
+    from services.actor.backends import BackendSettings
     from services.actor.highway import WorldSettings
     from services.actor.service import ActorService, ActorServiceSettings
 
     stop = stop_on_signals()
+    try:
+        vehicle = BackendSettings(
+            backend=backend, world=WorldSettings(scenario=scenario, traffic=traffic), truck_scenario=truck_scenario,
+            truck_settings=settings_file, realtime=realtime or backend == "truck",
+        )
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
     settings = ActorServiceSettings(
-        run=run, actor_id=actor_id, seed=seed, policy=policy,
-        world=WorldSettings(scenario=scenario, traffic=traffic),
+        run=run, actor_id=actor_id, seed=seed, policy=policy, vehicle=vehicle,
         spool_dir=f"{runs_dir}/{run}/spool/{actor_id}",
     )
     with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:

@@ -51,6 +51,8 @@ TTC_MAX_S = 100.0
 SIDE_MAX_M = 10.0
 # A vehicle counts as "alongside" when its centre is this close along the lane, m.
 ALONGSIDE_M = 10.0
+# Spacing of the points that draw a curved lane's lines on the map, m.
+ROAD_SAMPLE_M = 2.0
 # How far ahead the lane's curvature is averaged, in seconds of travel.
 CURVATURE_PREVIEW_S = 0.1
 
@@ -226,6 +228,21 @@ class DrivingEnv(gym.Env):
         x, y = self._ego.position
         return float(x), float(y)
 
+    def road_lines(self) -> list[np.ndarray]:
+        """The painted lines of the road, (n, 2) arrays of world x, y in metres (the map
+        frame of `Features.x/y`): each lane's marked edges, straight lanes as their end
+        points, curves sampled every `ROAD_SAMPLE_M`."""
+        lines = []
+        for lane in self._env.unwrapped.road.network.lanes_list():
+            straight = type(lane).__name__ == "StraightLane"
+            along = np.array([0.0, lane.length]) if straight else np.linspace(0.0, lane.length, max(2, int(lane.length / ROAD_SAMPLE_M) + 1))
+            for side, line_type in zip((-1, 1), lane.line_types):
+                if line_type == 0:  # LineType.NONE: nothing painted there
+                    continue
+                points = [lane.position(s_, side * lane.width_at(s_) / 2) for s_ in along]
+                lines.append(np.asarray(points, dtype=np.float32))
+        return lines
+
     # -- internals -------------------------------------------------------------------
     @property
     def _ego(self):
@@ -399,3 +416,12 @@ class DrivingEnv(gym.Env):
             "command": int(features.command),
         }
 
+
+
+def highway_vehicle(world: WorldSettings, realtime: bool = False):
+    """The highway-env world as a `Vehicle` (lockstep unless paced by the wall clock)."""
+    from common.driving import COMMAND_NAMES
+    from services.actor.vehicle import GymVehicle
+
+    env = DrivingEnv(world)
+    return GymVehicle(env, COMMAND_NAMES, env.settings.policy_hz, realtime=realtime, scenario=env.settings.scenario)

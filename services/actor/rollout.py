@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from common.metrics import RolloutMetrics
 from services.actor.actor import Actor, LocalOverseerLink
 from services.actor.backtracker import MODES, BacktrackSettings, Backtracker
-from services.actor.highway import DrivingEnv, WorldSettings
+from services.actor.highway import WorldSettings, highway_vehicle
 from services.actor.policies import scripted_policy
 from services.overseer.overseer import Overseer, OverseerSettings
 
@@ -34,7 +34,7 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
     """Drive `settings.minutes` of simulated time; the metrics include frames kept per mode."""
     world = settings.world
     overseer_settings = dataclasses.replace(settings.overseer, policy_hz=world.policy_hz)
-    env = DrivingEnv(world)
+    vehicle = highway_vehicle(world)
     kept = {mode: 0 for mode in MODES}
 
     def counter(mode):
@@ -46,7 +46,7 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
     adders = [Backtracker(dataclasses.replace(settings.backtrack, mode=m), counter(m), "rollout") for m in MODES]
     actor = Actor(
         "rollout",
-        env,
+        vehicle,
         scripted_policy(settings.policy, world.seed),
         LocalOverseerLink(Overseer(overseer_settings), "rollout"),
         adders,
@@ -55,6 +55,6 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
     try:
         metrics = actor.run(settings.minutes * 60.0)
     finally:
-        env.close()
+        vehicle.disconnect()
     metrics.kept = kept
     return metrics

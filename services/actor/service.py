@@ -35,16 +35,20 @@ from pathlib import Path
 import zenoh
 
 from common import keys
-from common.bus import declare_alive, put_reliable
+from common.bus import declare_alive, put_latest, put_reliable
 from common.codec import (
+    CameraMessage,
     CodecError,
     ReportMessage,
+    RoadMessage,
     ScheduleMessage,
     decode_ack,
     decode_schedule,
     decode_verdict,
     decode_weights,
+    encode_camera,
     encode_report,
+    encode_road,
     encode_state,
 )
 from common.driving import Features, Verdict
@@ -53,7 +57,7 @@ from common.seeding import demonstration_seed, iteration_seed
 from common.weights import WeightsError
 from services.actor.actor import Actor
 from services.actor.backtracker import BacktrackSettings, Backtracker
-from services.actor.highway import DrivingEnv, WorldSettings
+from services.actor.backends import BackendSettings, backend_info, make_vehicle
 from services.actor.noise import NoiseSettings, SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.shipper import SegmentShipper
@@ -77,7 +81,8 @@ class ActorServiceSettings:
     actor_id: str = "car-0"
     seed: int = 0
     """The actor's world seed (give each actor its own)."""
-    world: WorldSettings = field(default_factory=WorldSettings)
+    vehicle: BackendSettings = field(default_factory=BackendSettings)
+    """What this actor drives: highway-env, the pybullet truck, or the real truck."""
     noise: NoiseSettings = field(default_factory=NoiseSettings)
     policy: str = "subgoal"
     """Policy kind of the run's weights (the weights message says it too; a mismatch is refused)."""
@@ -85,61 +90,109 @@ class ActorServiceSettings:
     """Where unacknowledged segments wait (default runs/<run>/spool/<actor_id>)."""
     verdict_wait_log_s: float = 2.0
     """Say that the car is waiting for an overseer after this long without a verdict."""
+    camera_every_s: float = 0.5
+    """Send the monitor a camera frame this often (driving time, s); 0 sends none."""
+    silence_s: float = 0.4
+    """Real time: stop the vehicle when no verdict has come for this long, s."""
 
 
 class BusOverseerLink:
-    """The overseer at the other end of the bus; see the module docstring."""
+    """The overseer at the other end of the bus; see the module docstring.
 
-    def __init__(self, session: zenoh.Session, run: str, actor_id: str, stop: threading.Event, wait_log_s: float = 2.0):
-        self.session, self.actor_id, self.stop, self.wait_log_s = session, actor_id, stop, wait_log_s
+    Verdicts are decoded on Zenoh's thread (they are small) so that `on_verdict` - a
+    real truck's watchdog - is fed the moment a valid one arrives, even while the
+    control loop is busy; the loop reads them from a queue."""
+
+    def __init__(self, session: zenoh.Session, run: str, actor_id: str, stop: threading.Event, wait_log_s: float = 2.0, realtime: bool = False):
+        self.session, self.actor_id, self.stop, self.wait_log_s, self.realtime = session, actor_id, stop, wait_log_s, realtime
         self.state_key = keys.actor_state(run, actor_id)
         self.policy_version, self.driver = -1, 0
         self.extra: dict = {}
         self.dropped = 0
+        self.on_verdict = None
+        """Called (on Zenoh's thread) with each valid verdict for this actor as it arrives."""
         self.round_trips: list[float] = []
         """Seconds from each state's put to its verdict's arrival."""
-        self._sent_at = 0.0
+        self._sent_at: dict[int, float] = {}
+        self._newest: Verdict | None = None
+        self._heard_at = time.monotonic()
         self._inbox: queue.Queue = queue.Queue()
-        self._subscriber = session.declare_subscriber(
-            keys.overseer_command(run, actor_id), lambda sample: self._inbox.put((time.perf_counter(), sample))
-        )
+        self._subscriber = session.declare_subscriber(keys.overseer_command(run, actor_id), self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        arrived = time.perf_counter()
+        try:
+            actor_id, verdict = decode_verdict(sample.payload.to_bytes())
+            if actor_id != self.actor_id:
+                raise CodecError(f"a verdict for {actor_id!r} on the key of {self.actor_id!r}")
+        except CodecError as e:
+            self._inbox.put((arrived, e))
+            return
+        self._heard_at = time.monotonic()
+        if self.on_verdict is not None:
+            self.on_verdict()
+        self._inbox.put((arrived, verdict))
 
     def send(self, episode: int, features: Features, demonstrate: bool = False) -> None:
         extra = dict(self.extra, demonstrate=int(demonstrate))
         payload = encode_state(self.actor_id, episode, features, extra, policy_version=self.policy_version, driver=self.driver)
-        self._sent_at = time.perf_counter()
-        put_reliable(self.session, self.state_key, payload, express=True)
+        if len(self._sent_at) > 64:
+            self._sent_at.clear()
+        self._sent_at[features.step] = time.perf_counter()
+        if self.realtime:
+            put_latest(self.session, self.state_key, payload, express=True)  # the control loop never waits on the network
+        else:
+            put_reliable(self.session, self.state_key, payload, express=True)
+
+    def _next(self, timeout: float) -> Verdict | None:
+        """The next valid verdict from the queue, or None if none came within `timeout`."""
+        while True:
+            try:
+                arrived, item = self._inbox.get(timeout=timeout)
+            except queue.Empty:
+                return None
+            if isinstance(item, CodecError):
+                self.dropped += 1
+                log.warning("dropped a verdict: %s", item)
+                continue
+            sent = self._sent_at.pop(item.step, None)
+            if sent is not None:
+                self.round_trips.append(arrived - sent)
+            return item
 
     def receive(self, episode: int, step: int) -> Verdict:
         waited, said = 0.0, False
         while True:
-            try:
-                arrived, sample = self._inbox.get(timeout=0.05)
-            except queue.Empty:
+            verdict = self._next(timeout=0.05)
+            if verdict is None:
                 if self.stop.is_set():
-                    raise Stopped from None
+                    raise Stopped
                 waited += 0.05
                 if waited >= self.wait_log_s and not said:
                     log.warning("no verdict for episode %d step %d after %.0f s: is an overseer running? The car waits.", episode, step, waited)
                     said = True
                 continue
-            try:
-                actor_id, verdict = decode_verdict(sample.payload.to_bytes())
-            except CodecError as e:
-                self.dropped += 1
-                log.warning("dropped a verdict on %s: %s", sample.key_expr, e)
-                continue
-            if actor_id != self.actor_id:
-                self.dropped += 1
-                log.warning("dropped a verdict for %s on my key", actor_id)
-                continue
+            self._newest = verdict
             if (verdict.episode, verdict.step) == (episode, step):
-                self.round_trips.append(arrived - self._sent_at)
                 if said:
                     log.info("the overseer answers again")
                 self.driver = int(verdict.takeover)
                 return verdict
             # a verdict for an earlier step (e.g. a second overseer, or a resend): not ours now
+
+    def latest(self, episode: int) -> Verdict | None:
+        """Real time: the newest verdict that has arrived for `episode` (the latest one wins)."""
+        while (verdict := self._next(timeout=0.0)) is not None:
+            self._newest = verdict
+        v = self._newest
+        if v is None or v.episode != episode:
+            return None
+        self.driver = int(v.takeover)
+        return v
+
+    def silent_s(self) -> float:
+        """Seconds since the last valid verdict arrived."""
+        return time.monotonic() - self._heard_at
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -153,6 +206,8 @@ class WeightSubscriber:
         self._lock = threading.Lock()
         self._pending: bytes | None = None
         self.refused = 0
+        self.on_refused = None
+        """Called with the reason when weights are refused (a real truck's watchdog brakes)."""
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -184,12 +239,71 @@ class WeightSubscriber:
         except (CodecError, WeightsError) as e:
             self.refused += 1
             log.error("refused weights: %s; driving on with version %d", e, policy.version)
+            if self.on_refused is not None:
+                self.on_refused(str(e))
             return False
         log.info("now driving version %d", policy.version)
         return True
 
     def close(self) -> None:
         self._subscriber.undeclare()
+
+
+class Telemetry:
+    """What the actor shows the monitor beyond its states.
+
+    - ``actor/<id>/camera``: the newest frame the policy saw, with the step's command
+      and driver, every `camera_every_s` of driving (put without waiting: under load
+      Zenoh drops frames, never the actor's step rate);
+    - ``actor/<id>/road``: the road's static lines, put when the actor first drives a
+      scenario; a queryable answers monitors that start later.
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, actor_id: str, camera_every_s: float):
+        self.session, self.actor_id, self.camera_every_s = session, actor_id, camera_every_s
+        self.camera_key, self.road_key = keys.actor_camera(run, actor_id), keys.actor_road(run, actor_id)
+        self.cameras_sent = 0
+        self._road: bytes | None = None
+        self._road_scenario: str | None = None
+        self._camera_due: tuple[int, float] = (-1, 0.0)
+        self._queryable = session.declare_queryable(self.road_key, self._on_query)
+
+    def on_step(self, vehicle, info: dict) -> None:
+        if vehicle.scenario != self._road_scenario:
+            self._road_scenario = vehicle.scenario
+            self._publish_road(vehicle)
+        if self.camera_every_s > 0:
+            self._maybe_send_camera(vehicle.episode, info["step"])
+
+    def _publish_road(self, vehicle) -> None:
+        lines = [line for line in vehicle.road_lines() if len(line) >= 2]
+        if not lines:
+            return
+        try:
+            self._road = encode_road(RoadMessage(actor_id=self.actor_id, scenario=vehicle.scenario, lines=tuple(lines)))
+        except CodecError as e:
+            log.warning("the road of %s does not fit a message: %s", vehicle.scenario, e)
+            return
+        put_reliable(self.session, self.road_key, self._road)
+
+    def _maybe_send_camera(self, episode: int, step) -> None:
+        due_episode, due_time = self._camera_due
+        if episode == due_episode and step.sim_time < due_time - 1e-9:
+            return
+        self._camera_due = (episode, step.sim_time + self.camera_every_s)
+        msg = CameraMessage(
+            actor_id=self.actor_id, episode=episode, step=step.step, sim_time=step.sim_time,
+            command=step.command, driver=step.driver, frame=step.frames[-1],
+        )
+        put_latest(self.session, self.camera_key, encode_camera(msg))
+        self.cameras_sent += 1
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        if self._road is not None:
+            query.reply(self.road_key, self._road)
+
+    def close(self) -> None:
+        self._queryable.undeclare()
 
 
 class ScheduleFollower:
@@ -249,22 +363,25 @@ class ActorService:
         self.session, self.settings = session, settings
         s = settings
         keys.validate_name(s.actor_id, "actor id")
-        self.world = s.world.resolved()
+        self.info = backend_info(s.vehicle)
         self.model_settings = ModelSettings(
             policy=s.policy,
-            frame_stack=self.world.frame_stack,
-            frame_size=self.world.frame_size,
+            frame_stack=self.info.frame_stack,
+            frame_size=self.info.frame_size,
+            n_commands=len(self.info.commands),
         )
         spool = Path(s.spool_dir) if s.spool_dir else Path("runs") / s.run / "spool" / s.actor_id
         self._token = declare_alive(session, s.run, "actor", s.actor_id)
         self.stop = threading.Event()
-        self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.verdict_wait_log_s)
+        self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.verdict_wait_log_s, realtime=self.info.realtime)
         self.weights = WeightSubscriber(session, s.run, s.policy)
         self.schedule = ScheduleFollower(session, s.run)
         self.shipper = SegmentShipper(session, s.run, spool)
         self.policy = LearnedPolicy(self.model_settings)
         self._reports: dict[tuple[int, str], ReportMessage] = {}
-        log.info("actor %s on %s (seed %d), spool %s", s.actor_id, self.world.scenario, s.seed, spool)
+        self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
+        clock = "real time" if self.info.realtime else "lockstep"
+        log.info("actor %s drives %s (%s, %d commands, seed %d), spool %s", s.actor_id, s.vehicle.backend, clock, len(self.info.commands), s.seed, spool)
 
     def run(self, stop: threading.Event | None = None) -> None:
         """Drive what the learner schedules until it says done or `stop` is set."""
@@ -321,18 +438,24 @@ class ActorService:
             self.shipper.ship(segment)
             cut += 1
 
-        env = DrivingEnv(dataclasses.replace(self.world, seed=seed))
+        vehicle = make_vehicle(s.vehicle, seed)
+        vehicle.connect()
+        watchdog = getattr(vehicle, "watchdog", None)
+        self.link.on_verdict = None if watchdog is None else watchdog.feed
+        self.weights.on_refused = None if watchdog is None else (lambda reason: watchdog.trip(f"weights refused: {reason}"))
         policy = ZeroPolicy() if demonstrating else self.policy
         self.policy.track_subgoals(schedule.k)
         self.link.extra = {}
         actor = Actor(
             s.actor_id,
-            env,
+            vehicle,
             policy,
             self.link,
             [Backtracker(backtrack, ship, s.actor_id)],
+            on_step=lambda info: self.telemetry.on_step(vehicle, info),
             between_steps=None if demonstrating else self._between_steps,
             demonstration=SteeringNoise(s.noise, seed=s.seed) if demonstrating else None,
+            silence_s=s.silence_s,
         )
         log.info("iteration %d: %s for %.1f simulated minutes (seed %d)", schedule.iteration, schedule.phase, schedule.minutes, seed)
         self.link.policy_version = policy.version
@@ -341,7 +464,8 @@ class ActorService:
         try:
             metrics = actor.run(schedule.minutes * 60.0)
         finally:
-            env.close()
+            self.link.on_verdict = self.weights.on_refused = None
+            vehicle.disconnect()
         elapsed = time.perf_counter() - start
         rtt = sorted(self.link.round_trips) or [0.0]
         log.info(
@@ -375,7 +499,7 @@ class ActorService:
         raise Stopped
 
     def close(self) -> None:
-        for part in (self.shipper, self.link, self.weights, self.schedule):
+        for part in (self.shipper, self.link, self.weights, self.schedule, self.telemetry):
             part.close()
         self._token.undeclare()
 

@@ -94,6 +94,14 @@ class Vehicle(ABC):
     def episode(self) -> int:
         """The current episode's id (unique within a run: segment ids are built from it)."""
 
+    scenario: str = "world"
+    """Names the road (actors on the same scenario share one map drawing)."""
+
+    def road_lines(self) -> list[np.ndarray]:
+        """The road's static lines, (n, 2) arrays of x, y in metres (the frame of
+        `Features.x/y`), for the map view; none where the backend knows no map."""
+        return []
+
     def __enter__(self) -> Vehicle:
         self.connect()
         return self
@@ -107,8 +115,9 @@ class GymVehicle(Vehicle):
     observation dict ``frames``/``speed``/``command``, ``info["features"]`` and
     ``info["end_reason"]``, an ``episode`` property) as a lockstep `Vehicle`."""
 
-    def __init__(self, env, commands: tuple[str, ...], control_hz: float, realtime: bool = False):
+    def __init__(self, env, commands: tuple[str, ...], control_hz: float, realtime: bool = False, scenario: str = "sim"):
         self.env, self.commands, self.control_hz, self.realtime = env, tuple(commands), control_hz, realtime
+        self.scenario = scenario
         self.frame_stack, self.frame_size = env.observation_space["frames"].shape[:2]
         self._latest: Observation | None = None
         self._closed = False
@@ -139,6 +148,9 @@ class GymVehicle(Vehicle):
     @property
     def episode(self) -> int:
         return self.env.episode
+
+    def road_lines(self) -> list[np.ndarray]:
+        return self.env.road_lines()
 
     @staticmethod
     def _observation(obs: dict, info: dict) -> Observation:

@@ -31,7 +31,7 @@ from common.metrics import RolloutMetrics
 from common.seeding import demonstration_seed, iteration_seed
 from services.actor.actor import Actor, LocalOverseerLink
 from services.actor.backtracker import BacktrackSettings, Backtracker
-from services.actor.highway import DrivingEnv, WorldSettings
+from services.actor.highway import WorldSettings, highway_vehicle
 from services.actor.noise import NoiseSettings, SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.learner.dataset import SegmentStore
@@ -184,13 +184,13 @@ def iteration_line(iteration: int, version: int, metrics: RolloutMetrics, frames
 
 def drive(s, learner, policy, seed, minutes, backtrack, overseer, noise=None) -> RolloutMetrics:
     """One actor drives `minutes` under the overseer; every segment goes straight into the learner."""
-    env = DrivingEnv(dataclasses.replace(s.world, seed=seed))
+    vehicle = highway_vehicle(dataclasses.replace(s.world, seed=seed))
     adder = Backtracker(backtrack, sink=learner.add, actor_id=ACTOR_ID)
-    actor = Actor(ACTOR_ID, env, policy, LocalOverseerLink(Overseer(overseer), ACTOR_ID), [adder], demonstration=noise)
+    actor = Actor(ACTOR_ID, vehicle, policy, LocalOverseerLink(Overseer(overseer), ACTOR_ID), [adder], demonstration=noise)
     try:
         return actor.run(minutes * 60.0)
     finally:
-        env.close()
+        vehicle.disconnect()
 
 
 def store_frames(learner: Learner) -> int:

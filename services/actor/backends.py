@@ -1,0 +1,95 @@
+"""Which `Vehicle` an actor drives: the registry of backends and their settings.
+
+Three backends implement `services.actor.vehicle.Vehicle`:
+
+- ``highway``: highway-env (scenarios ``highway`` and ``racetrack``; commands follow,
+  left, right), lockstep.
+- ``truck-sim``: the pybullet 1/10-scale truck among pedestrians (the paper's four
+  commands), lockstep, or paced by the wall clock with ``realtime`` (standing in for
+  the hardware).
+- ``truck``: the real truck (cameras, servo controller, watchdog), real time, from a
+  TOML settings file.
+
+`backend_info` says what a backend's policy must look like (commands, frame stack and
+size) without opening anything; `make_vehicle` opens one::
+
+    settings = BackendSettings(backend="truck-sim", truck_scenario="mixed")
+    with make_vehicle(settings, seed=7) as vehicle:
+        ob = vehicle.start_episode()
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from common.driving import COMMAND_NAMES, TRUCK_COMMAND_NAMES
+from services.actor.highway import WorldSettings
+
+BACKENDS = ("highway", "truck-sim", "truck")
+
+
+@dataclass
+class BackendSettings:
+    """What an actor drives."""
+
+    backend: str = "highway"
+    """highway (highway-env), truck-sim (pybullet truck) or truck (the real one)."""
+    world: WorldSettings = field(default_factory=WorldSettings)
+    """highway: the world's settings (scenario, traffic, ...)."""
+    truck_scenario: str = "mixed"
+    """truck-sim: `mixed` (each episode draws one of the four command scenarios) or one command's name."""
+    truck_settings: str | None = None
+    """truck: path of the truck's TOML settings (ports, calibration, cameras)."""
+    realtime: bool = False
+    """Drive on the wall clock at a fixed control rate, never waiting for the network
+    (always on for the real truck; for a simulator it stands in for the hardware)."""
+
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r}; choose one of {BACKENDS}")
+        if self.backend == "truck" and not self.truck_settings:
+            raise ValueError("the truck backend needs its settings file (--settings truck.toml; see deploy/truck.example.toml)")
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """What the policy driving a backend must fit."""
+
+    commands: tuple[str, ...]
+    frame_stack: int
+    frame_size: int
+    control_hz: float
+    realtime: bool
+    overseer_profile: str
+    """The `services.overseer.overseer.overseer_profile` that suits its scale."""
+
+
+def backend_info(settings: BackendSettings) -> BackendInfo:
+    if settings.backend == "highway":
+        w = settings.world.resolved()
+        return BackendInfo(COMMAND_NAMES, w.frame_stack, w.frame_size, w.policy_hz, settings.realtime, "car")
+    if settings.backend == "truck-sim":
+        from services.actor.truck_sim import TruckSimSettings
+
+        t = TruckSimSettings()
+        return BackendInfo(TRUCK_COMMAND_NAMES, t.frame_stack, t.frame_size, t.policy_hz, settings.realtime, "truck")
+    from services.actor.truck import load_truck_settings
+
+    t = load_truck_settings(settings.truck_settings)
+    return BackendInfo(TRUCK_COMMAND_NAMES, t.frame_stack, t.frame_size, t.control_hz, True, "truck")
+
+
+def make_vehicle(settings: BackendSettings, seed: int):
+    """A new, connected-on-enter `Vehicle` whose first episode uses `seed` (simulators)."""
+    if settings.backend == "highway":
+        from services.actor.highway import highway_vehicle
+
+        return highway_vehicle(dataclasses.replace(settings.world, seed=seed), realtime=settings.realtime)
+    if settings.backend == "truck-sim":
+        from services.actor.truck_sim import truck_sim_vehicle
+
+        return truck_sim_vehicle(seed=seed, scenario=settings.truck_scenario, realtime=settings.realtime)
+    from services.actor.truck import TruckVehicle, load_truck_settings
+
+    return TruckVehicle(load_truck_settings(settings.truck_settings), first_episode=seed)
