@@ -750,13 +750,15 @@ class CameraMessage:
     sim_time: float
     command: int
     """c_t of the step the frame shows."""
+    command_name: str
+    """Its name in the actor's backend (commands differ per backend)."""
     driver: int
     """Who drives that step: DRIVER_POLICY or DRIVER_EXPERT."""
     frame: np.ndarray
     """(height, width) uint8 grayscale, the newest frame of the observation."""
 
 
-_CAMERA_FIELDS = ("actor_id", "episode", "step", "sim_time", "command", "driver", "frame")
+_CAMERA_FIELDS = ("actor_id", "episode", "step", "sim_time", "command", "command_name", "driver", "frame")
 
 
 def _camera_from_body(body: dict) -> CameraMessage:
@@ -768,6 +770,7 @@ def _camera_from_body(body: dict) -> CameraMessage:
         step=_int(body["step"], f"{where}.step", lo=0),
         sim_time=_float(body["sim_time"], f"{where}.sim_time"),
         command=_int(body["command"], f"{where}.command", lo=0, hi=MAX_COMMANDS - 1),
+        command_name=_text(body["command_name"], f"{where}.command_name", max_chars=32),
         driver=_int(body["driver"], f"{where}.driver", lo=0, hi=1),
         frame=decode_array(body["frame"], f"{where}.frame", dtype="uint8", ndim=2, max_shape=(MAX_FRAME_SIDE, MAX_FRAME_SIDE)),
     )

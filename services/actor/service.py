@@ -273,7 +273,7 @@ class Telemetry:
             self._road_scenario = vehicle.scenario
             self._publish_road(vehicle)
         if self.camera_every_s > 0:
-            self._maybe_send_camera(vehicle.episode, info["step"])
+            self._maybe_send_camera(vehicle, info["step"])
 
     def _publish_road(self, vehicle) -> None:
         lines = [line for line in vehicle.road_lines() if len(line) >= 2]
@@ -286,14 +286,15 @@ class Telemetry:
             return
         put_reliable(self.session, self.road_key, self._road)
 
-    def _maybe_send_camera(self, episode: int, step) -> None:
+    def _maybe_send_camera(self, vehicle, step) -> None:
+        episode = vehicle.episode
         due_episode, due_time = self._camera_due
         if episode == due_episode and step.sim_time < due_time - 1e-9:
             return
         self._camera_due = (episode, step.sim_time + self.camera_every_s)
         msg = CameraMessage(
             actor_id=self.actor_id, episode=episode, step=step.step, sim_time=step.sim_time,
-            command=step.command, driver=step.driver, frame=step.frames[-1],
+            command=step.command, command_name=vehicle.commands[step.command], driver=step.driver, frame=step.frames[-1],
         )
         put_latest(self.session, self.camera_key, encode_camera(msg))
         self.cameras_sent += 1

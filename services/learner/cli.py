@@ -77,6 +77,7 @@ def learner_command(
     bc_minutes: Annotated[float, typer.Option(help="Simulated minutes each actor demonstrates at iteration 0.")] = 5.0,
     seed: Annotated[int, typer.Option(help="Seed of sampling and initial weights.")] = 0,
     scenario: Annotated[str, typer.Option(help="Scenario of the actors (sets the frame shape and the saved config).")] = "highway",
+    backend: Annotated[str, typer.Option(help="What the actors drive: highway, truck-sim or truck (sets the policy's command branches).")] = "highway",
     m: Annotated[int, typer.Option(help="M: steps backtracked before each takeover (lbb).")] = 5,
     bc_steps: Annotated[int, typer.Option(help="Gradient steps of iteration 0.")] = 600,
     train_steps: Annotated[int, typer.Option(help="Gradient steps after each later iteration.")] = 300,
@@ -106,7 +107,7 @@ def learner_command(
     stop = stop_on_signals()
     experiment = ExperimentSettings(
         run=run, runs_dir=runs_dir, policy=policy, collect=collect, k=k, iterations=iterations,
-        minutes_per_iteration=minutes_per_iteration, bc_minutes=bc_minutes, seed=seed,
+        minutes_per_iteration=minutes_per_iteration, bc_minutes=bc_minutes, seed=seed, backend=backend,
         world=WorldSettings(scenario=scenario), backtrack=BacktrackSettings(m=m),
         learner=LearnerSettings(bc_steps=bc_steps, steps_per_iteration=train_steps, batch_size=batch_size, threads=threads),
     )

@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.driving import COMMAND_NAMES, TRUCK_COMMAND_NAMES
 from common.metrics import RolloutMetrics
 from common.seeding import demonstration_seed, iteration_seed
 from services.actor.actor import Actor, LocalOverseerLink
@@ -63,6 +64,8 @@ class ExperimentSettings:
     bc_minutes: float = 30.0
     """Simulated minutes of expert demonstration for iteration 0 (the paper used 30)."""
     seed: int = 0
+    backend: str = "highway"
+    """What the actors drive (highway, truck-sim, truck): sets the policy's command branches."""
     world: WorldSettings = field(default_factory=lambda: WorldSettings(scenario="racetrack"))
     overseer: OverseerSettings = field(default_factory=OverseerSettings)
     backtrack: BacktrackSettings = field(default_factory=BacktrackSettings)
@@ -76,12 +79,24 @@ class ExperimentSettings:
             world=self.world.resolved(),
             overseer=dataclasses.replace(self.overseer, policy_hz=self.world.policy_hz, seed=self.seed),
             backtrack=dataclasses.replace(self.backtrack, mode=self.collect, k=self.k),
-            learner=dataclasses.replace(self.learner, policy=self.policy, k=self.k, seed=self.seed).resolved(),
+            learner=dataclasses.replace(
+                self.learner, policy=self.policy, k=self.k, seed=self.seed,
+                model=dataclasses.replace(self.learner.model, n_commands=n_commands(self.backend)),
+            ).resolved(),
         )
 
     @property
     def run_dir(self) -> Path:
         return Path(self.runs_dir) / self.run
+
+
+def n_commands(backend: str) -> int:
+    """Command branches of a backend's policy: follow/left/right, or the truck's four."""
+    if backend == "highway":
+        return len(COMMAND_NAMES)
+    if backend in ("truck-sim", "truck"):
+        return len(TRUCK_COMMAND_NAMES)
+    raise ValueError(f"unknown backend {backend!r}")
 
 
 def run_experiment(settings: ExperimentSettings, resume: bool = False) -> list[dict]:

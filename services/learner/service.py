@@ -12,6 +12,10 @@ It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
 - ``learner/report`` (query): an actor's account of a phase, sent once all its
   segments are acknowledged; the reply acknowledges it.
 
+For the monitor it puts a summary of every stored segment on ``learner/segments``
+and, on ``learner/main/metrics``, its counters and losses every 2 s and each
+iteration's metrics line (``iteration/<name>``).
+
 Two schedules. ``sync`` is the paper's protocol: every live actor demonstrates
 (iteration 0), then drives iteration i with version i; the learner waits for each live
 actor's report — an actor that dies is dropped from the barrier with a log line, and
@@ -32,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,7 +53,9 @@ from common.codec import (
     encode_ack,
     encode_metrics,
     encode_schedule,
+    encode_summary,
     encode_weights,
+    summarize_segment,
 )
 from common.metrics import RolloutMetrics
 from common.segment import Segment
@@ -156,6 +163,19 @@ class LearnerService:
         self.learner.on_stored(segment, added)
         if added:
             self.lags.append(max(self.learner.version, 0) - segment.version)
+            summary = summarize_segment(segment, store_frames(self.learner))
+            put_reliable(self.session, keys.learner_segments(self.run_name), encode_summary(summary))
+
+    def _publish_iteration(self, line: dict) -> None:
+        """An iteration's metrics line on the bus (``iteration/<name>``), for the monitor's iteration plots."""
+        values = {"iteration": line["iteration"]}
+        for name, value in line.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+                values[f"iteration/{name}"] = value
+        for name, value in (line.get("losses") or {}).items():
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                values[f"iteration/losses/{name}"] = value
+        put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
 
     def _answer_report(self, query: zenoh.Query) -> None:
         payload = query.payload
@@ -218,6 +238,7 @@ class LearnerService:
             reports = self.phase(iteration, "drive", iteration, self.s.minutes_per_iteration, self.s.collect)
             line = self._line(iteration, reports, frames, segments, time.perf_counter() - start)
             append_metrics(self.metrics_path, line)
+            self._publish_iteration(line)
             lines.append(line)
             log.info("iteration %d: %.1f m without intervention (%d actors)", iteration, line["distance_without_intervention"], line["actors"])
         return lines
@@ -235,6 +256,7 @@ class LearnerService:
             reports, self.reports = self.reports, []
             line = self._line(len(lines), reports, frames, segments, time.perf_counter() - start, version=version)
             append_metrics(self.metrics_path, line)
+            self._publish_iteration(line)
             lines.append(line)
             start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
             if len(lines) < self.s.iterations:

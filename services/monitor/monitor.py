@@ -40,8 +40,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from common.codec import MetricsMessage, ScheduleMessage, StateMessage
-from common.driving import DRIVER_EXPERT, Verdict
+from common.codec import CameraMessage, MetricsMessage, RoadMessage, ScheduleMessage, StateMessage, SummaryMessage
+from common.driving import DRIVER_EXPERT, DRIVER_NAMES, Verdict
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +60,7 @@ EXPERT_COLOR = 0xFF7F0EFF  # orange
 TAKEOVER_START_COLOR = 0xD62728FF  # red: the expert takes over
 TAKEOVER_END_COLOR = 0x2CA02CFF  # green: control handed back to the policy
 FAILURE_COLOR = 0x000000FF  # black: crashed or off the road
+ROAD_COLOR = 0x9A9A9AFF  # grey: the painted lines
 # Per-actor line colours in the plots: none of the colours above, so that a speed line
 # is never mistaken for "the expert drove".
 ACTOR_PALETTE = (0x2CA02CFF, 0x9467BDFF, 0x8C564BFF, 0xE377C2FF, 0x17BECFFF, 0xBCBD22FF, 0x7F7F7FFF)
@@ -70,6 +71,8 @@ TRAJECTORY_RADIUS = rr.Radius.ui_points(1.5)
 PATH_RADIUS = rr.Radius.ui_points(1.0)
 POSITION_RADIUS = rr.Radius.ui_points(6.0)
 MARKER_RADIUS = rr.Radius.ui_points(5.0)
+ROAD_RADIUS = rr.Radius.ui_points(0.75)
+CAMERA_BORDER_RADIUS = rr.Radius.ui_points(3.0)
 
 
 @dataclass
@@ -177,8 +180,18 @@ def actor_map_path(actor_id: str, what: str) -> str:
 
 
 def actor_scalar_path(actor_id: str, what: str) -> str:
-    """``actors/<id>/<what>``: speed, policy_version, subgoal_distance, takeover, danger, episode."""
+    """``actors/<id>/<what>``: speed, policy_version, subgoal_distance, takeover, danger, episode, frames_stored."""
     return f"actors/{_part(actor_id)}/{what}"
+
+
+def camera_path(actor_id: str) -> str:
+    """``cameras/<id>``: the actor's camera image; ``cameras/<id>/driver`` the box around it, coloured and labelled by driver and command."""
+    return f"cameras/{_part(actor_id)}"
+
+
+def road_path(scenario: str) -> str:
+    """``map/road/<scenario>``: the road's painted lines, static."""
+    return _path("map", "road", scenario)
 
 
 def learner_metric_path(name: str) -> str:
@@ -224,7 +237,7 @@ def _history_ranges() -> rrb.VisibleTimeRanges:
 
 
 def default_blueprint(actor_ids: list[str] | tuple[str, ...] = ()) -> rrb.Blueprint:
-    """The layout sent with the recording: the map (left) and time series (right).
+    """The layout sent with the recording: the map and the cameras (left), time series (right).
 
     A 2D view shows latest-at data by default; the trajectory, path, takeover and
     failure entities get a per-entity "everything up to the cursor" range so the whole
@@ -235,6 +248,10 @@ def default_blueprint(actor_ids: list[str] | tuple[str, ...] = ()) -> rrb.Bluepr
     history = _history_ranges()
     overrides = {f"/{actor_map_path(a, what)}": history for a in ids for what in ("trajectory", "path", "takeovers", "failures")}
     map_view = rrb.Spatial2DView(name="map: blue policy, orange expert; red takeover, green hand-back, black failure", origin="/map", overrides=overrides)
+    cameras = [rrb.Spatial2DView(name=f"{a} camera", origin=f"/{camera_path(a)}") for a in ids] or [rrb.Spatial2DView(name="cameras", origin="/cameras")]
+    left = rrb.Vertical(map_view, rrb.Horizontal(*cameras[:4]), row_shares=[3, 1]) if len(cameras) <= 4 else rrb.Vertical(
+        map_view, rrb.Tabs(*cameras), row_shares=[3, 1]
+    )
     if ids:
         per_actor = rrb.Tabs(
             *[
@@ -260,13 +277,23 @@ def default_blueprint(actor_ids: list[str] | tuple[str, ...] = ()) -> rrb.Bluepr
             rrb.TimeSeriesView(name="d+ / d−", contents=["+ /learner/d_plus", "+ /learner/d_minus"]),
         ),
         rrb.Horizontal(
+            rrb.TimeSeriesView(
+                name="per iteration: distance (m) and time (s) without intervention",
+                contents=["+ /learner/iteration/distance_without_intervention", "+ /learner/iteration/time_without_intervention"],
+            ),
+            rrb.TimeSeriesView(
+                name="per iteration: takeovers, frames added; data set",
+                contents=["+ /learner/iteration/takeovers", "+ /learner/iteration/frames_added", "+ /learner/data/frames"],
+            ),
+        ),
+        rrb.Horizontal(
             rrb.TimeSeriesView(name="policy lag", origin="/learner/lag"),
             rrb.TimeSeriesView(name="services alive", origin="/services"),
             rrb.TimeSeriesView(name="monitor: dropped, refused", contents=["+ /monitor/**", "- /monitor/received"]),
         ),
     )
     return rrb.Blueprint(
-        rrb.Horizontal(map_view, series, column_shares=[3, 2]),
+        rrb.Horizontal(left, series, column_shares=[3, 2]),
         # wall_time is the clock actors and learner share; "following" keeps the cursor at
         # the newest data, so the map shows the whole drive so far.
         rrb.TimePanel(timeline=WALL_TIME, play_state="following", state="collapsed"),
@@ -477,6 +504,9 @@ class MonitorCounters:
     """Takeover transitions whose state never arrived (dropped), so no position to mark."""
     ignored_values: int = 0
     """Metric values or sub-goal distances that were not numbers."""
+    cameras: int = 0
+    roads: int = 0
+    summaries: int = 0
 
 
 @dataclass
@@ -530,6 +560,8 @@ class _Actor:
         self.takeover: tuple[int, bool] = (-1, False)
         """(episode, takeover) of the last verdict: transitions make the markers."""
         self.has_subgoal = False
+        self.frames_stored = 0
+        """Labelled frames of this actor's segments the learner stored."""
         self.latest: tuple | None = None
         """(step, sim_time, wall, x, y) of the newest state, for `position`."""
 
@@ -555,6 +587,8 @@ class Monitor:
         """The learner's iteration, from its schedule (or an ``iteration`` metric): the learner's `iteration` timeline."""
         self.services: dict[tuple[str, str], bool] = {}
         """(role, id) -> whether its liveliness token is there, as last seen."""
+        self.roads: set[str] = set()
+        """Scenarios whose road is drawn (once each, however many actors drive it)."""
         self._buffered = 0
 
     # -- inputs ------------------------------------------------------------------------
@@ -624,6 +658,49 @@ class Monitor:
                 self.counters.ignored_values += 1  # short status strings have no plot
                 continue
             self.rec.log(path_of(name), rr.Scalars(float(value)))
+
+    def on_camera(self, msg: CameraMessage, wall: float) -> None:
+        """A camera frame, framed by a box coloured by who drives (blue policy, orange expert)
+        and labelled with the command."""
+        self._actor(msg.actor_id)
+        self.counters.cameras += 1
+        self._set_times(wall=wall, step=msg.step, sim_time=msg.sim_time)
+        path = camera_path(msg.actor_id)
+        self.rec.log(path, rr.Image(np.ascontiguousarray(msg.frame), color_model="L"))
+        h, w = msg.frame.shape
+        driver = DRIVER_NAMES[msg.driver]
+        self.rec.log(
+            f"{path}/driver",
+            rr.Boxes2D(
+                mins=[[0, 0]], sizes=[[w, h]], colors=[EXPERT_COLOR if msg.driver == DRIVER_EXPERT else POLICY_COLOR],
+                radii=[CAMERA_BORDER_RADIUS], labels=[f"{msg.command_name} · {driver}"], show_labels=True,
+            ),
+        )  # fmt: skip
+
+    def on_road(self, msg: RoadMessage, wall: float) -> None:
+        """The road's lines, drawn once per scenario as static data (they hold on every timeline)."""
+        if msg.scenario in self.roads:
+            return
+        self.roads.add(msg.scenario)
+        self.counters.roads += 1
+        self.rec.log(road_path(msg.scenario), rr.LineStrips2D([np.asarray(line) for line in msg.lines], colors=[ROAD_COLOR], radii=[ROAD_RADIUS]), static=True)
+        log.info("road of %s: %d lines", msg.scenario, len(msg.lines))
+
+    def on_summary(self, msg: SummaryMessage, wall: float) -> None:
+        """A segment the learner stored: the data set's growth, and per actor what it contributed."""
+        actor = self._actor(msg.actor_id)
+        self.counters.summaries += 1
+        actor.frames_stored += msg.labelled
+        self._set_times(wall=wall, iteration=self.iteration)
+        self.rec.log("learner/data/frames", rr.Scalars(float(msg.dataset_frames)))
+        self.rec.log(actor_scalar_path(msg.actor_id, "frames_stored"), rr.Scalars(float(actor.frames_stored)))
+        self.rec.log(
+            "learner/segments",
+            rr.TextLog(
+                f"{msg.segment_id}: {msg.labelled} labelled ({msg.expert} expert, {msg.backtracked} backtracked), "
+                f"{msg.mode}, steps {msg.first_step}-{msg.last_step}, version {msg.policy_version}"
+            ),
+        )
 
     def on_schedule(self, schedule: ScheduleMessage, wall: float) -> None:
         self.iteration = schedule.iteration

@@ -1,9 +1,11 @@
 """The monitor on the bus (`lfi monitor`): subscribes to a run's telemetry and draws it in Rerun.
 
 It subscribes (and never publishes anything but its liveliness token, so it cannot
-slow an actor) to ``lfi/<run>/actor/*/state``, ``lfi/<run>/overseer/*/command``,
-``lfi/<run>/*/*/metrics``, ``lfi/<run>/learner/schedule`` and the liveliness tokens
-under ``lfi/<run>/alive/**``. Weights are not subscribed to: they are megabytes each,
+slow an actor) to ``lfi/<run>/actor/*/state``, ``actor/*/camera``, ``actor/*/road``,
+``lfi/<run>/overseer/*/command``, ``lfi/<run>/*/*/metrics``, ``learner/schedule``,
+``learner/segments`` and the liveliness tokens under ``lfi/<run>/alive/**``; at start
+it asks the actors' road queryables and the learner's schedule queryable, so a monitor
+that starts late (or restarts) draws the road and knows the iteration at once. Weights are not subscribed to: they are megabytes each,
 and the learner's metrics carry ``learner/version``. Zenoh's callbacks only put the
 sample into a bounded `Inbox` (dropping the oldest when it is full, and counting);
 `MonitorService.run` drains it, decodes, hands each message to the pure `Monitor`
@@ -26,12 +28,22 @@ import zenoh
 
 from common import keys
 from common.bus import declare_alive, watch_alive
-from common.codec import CodecError, decode_metrics, decode_schedule, decode_state, decode_verdict
+from common.codec import (
+    CodecError,
+    decode_camera,
+    decode_metrics,
+    decode_road,
+    decode_schedule,
+    decode_state,
+    decode_summary,
+    decode_verdict,
+)
 from services.monitor.monitor import RRD_NAME, Inbox, Monitor, MonitorSettings, Recording, ViewerSettings, open_recording
 
 log = logging.getLogger(__name__)
 
 STATE, VERDICT, METRICS, SCHEDULE = "state", "verdict", "metrics", "schedule"
+CAMERA, ROAD, SUMMARY = "camera", "road", "summary"
 
 
 def all_overseer_commands(run: str) -> str:
@@ -75,8 +87,13 @@ class MonitorService:
                 (VERDICT, all_overseer_commands(run)),
                 (METRICS, keys.all_metrics(run)),
                 (SCHEDULE, keys.learner_schedule(run)),
+                (CAMERA, keys.all_actor_cameras(run)),
+                (ROAD, keys.all_actor_roads(run)),
+                (SUMMARY, keys.learner_segments(run)),
             ):
                 self._subs.append(session.declare_subscriber(key, self._enqueue(kind)))
+            for kind, key in ((ROAD, keys.all_actor_roads(run)), (SCHEDULE, keys.learner_schedule(run))):
+                self._ask(kind, key)
             self._alive = watch_alive(session, run)  # rare events: their own FIFO, never dropped with the telemetry
             self._token = declare_alive(session, run, "monitor", self.monitor_id)
         except BaseException:
@@ -93,6 +110,16 @@ class MonitorService:
             offer((kind, sample, time.time()))
 
         return callback
+
+    def _ask(self, kind: str, key: str) -> None:
+        """Query `key` without waiting; the replies join the inbox like samples."""
+        offer = self.inbox.offer
+
+        def on_reply(reply) -> None:
+            if reply.ok is not None:
+                offer((kind, reply.ok, time.time()))
+
+        self.session.get(key, on_reply, timeout=2.0)
 
     # -- the loop -------------------------------------------------------------------------
 
@@ -146,6 +173,18 @@ class MonitorService:
                 self.monitor.on_metrics(msg, wall)
             elif kind == SCHEDULE:
                 self.monitor.on_schedule(decode_schedule(payload), wall)
+            elif kind == CAMERA:
+                msg = decode_camera(payload)
+                if keys.parse_actor_key(self.run_name, key, "camera") != msg.actor_id:
+                    raise CodecError(f"camera of {msg.actor_id!r} on another key")
+                self.monitor.on_camera(msg, wall)
+            elif kind == ROAD:
+                msg = decode_road(payload)
+                if keys.parse_actor_key(self.run_name, key, "road") != msg.actor_id:
+                    raise CodecError(f"road of {msg.actor_id!r} on another key")
+                self.monitor.on_road(msg, wall)
+            elif kind == SUMMARY:
+                self.monitor.on_summary(decode_summary(payload), wall)
         except (CodecError, keys.KeyNameError) as e:
             self.monitor.counters.refused += 1
             log.warning("refused a %s on %s: %s", kind, key, e)

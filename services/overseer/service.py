@@ -8,10 +8,16 @@ counted and dropped. When an actor's liveliness token goes, its state is forgott
 An actor may ask for a demonstration step (``extra["demonstrate"] = 1``: iteration 0's
 expert driving); the expert then drives that step whatever the danger.
 
+A person can oversee instead (`HumanOverseer`, services/overseer/human.py): the
+same verdicts, but only for the actor the person watches; states of other actors get
+no verdict from this service at all, so another overseer can answer them. Between
+states the person's input device is read (a keyboard window must keep pumping events).
+
 The Zenoh callbacks only enqueue; `OverseerService.run` does the work::
 
     with open_session(options) as session:
         OverseerService(session, run="r1", settings=OverseerSettings()).run(stop_event)
+        # or: OverseerService(session, "r1", overseer=HumanOverseer(device), overseer_id="human")
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import zenoh
 from common import keys
 from common.bus import declare_alive, put_reliable, watch_alive
 from common.codec import CodecError, decode_state, encode_metrics, encode_verdict
+from services.overseer.human import HumanOverseer
 from services.overseer.overseer import Overseer, OverseerSettings
 
 log = logging.getLogger(__name__)
@@ -44,15 +51,31 @@ class OverseerCounters:
 
 
 class OverseerService:
-    def __init__(self, session: zenoh.Session, run: str, settings: OverseerSettings, overseer_id: str = "sim"):
+    """The simulated `Overseer` made from `settings`, or the `overseer` given (a `HumanOverseer`)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        settings: OverseerSettings | None = None,
+        overseer_id: str = "sim",
+        overseer: Overseer | HumanOverseer | None = None,
+    ):
+        if settings is not None and overseer is not None:
+            raise ValueError("give the simulated overseer's settings or an overseer, not both")
         self.session, self.run_name, self.overseer_id = session, run, keys.validate_name(overseer_id, "overseer id")
-        self.overseer = Overseer(settings)
+        self.overseer = overseer if overseer is not None else Overseer(settings or OverseerSettings())
+        self.human = isinstance(self.overseer, HumanOverseer)
         self.counters = OverseerCounters()
         self._inbox: queue.Queue = queue.Queue()
         self._token = declare_alive(session, run, "overseer", overseer_id)
         self._subscriber = session.declare_subscriber(keys.all_actor_states(run), self._inbox.put)
         self._alive = watch_alive(session, run)
-        log.info("overseeing %s (delay %.2f s, horizon %.2f s)", keys.all_actor_states(run), settings.delay.seconds, settings.danger.horizon_s)
+        if self.human:
+            log.info("overseeing %s: %s", keys.all_actor_states(run), self.overseer.describe())
+        else:
+            s = self.overseer.settings
+            log.info("overseeing %s (delay %.2f s, horizon %.2f s)", keys.all_actor_states(run), s.delay.seconds, s.danger.horizon_s)
 
     def run(self, stop: threading.Event) -> None:
         last_metrics = time.monotonic()
@@ -64,6 +87,8 @@ class OverseerService:
                     sample = None
                 if sample is not None:
                     self.handle(sample)
+                if self.human:  # also while only other actors' states arrive: a window must keep answering
+                    self.overseer.idle()
                 for event in self._alive.poll():
                     if event.role == "actor" and not event.alive:
                         log.info("actor %s is gone; forgetting it", event.ident)
@@ -81,6 +106,8 @@ class OverseerService:
             state = decode_state(sample.payload.to_bytes())
             if state.actor_id != actor_id:
                 raise CodecError(f"state of {state.actor_id!r} published on the key of {actor_id!r}")
+            if self.human and not self.overseer.watches(actor_id):
+                return  # another overseer's vehicle: no verdict, so that one's is the only answer
             verdict = self.overseer.judge(actor_id, state.episode, state.features, demonstrate=bool(state.extra.get("demonstrate")))
         except (CodecError, ValueError) as e:
             self.counters.dropped += 1

@@ -282,3 +282,52 @@ def test_markers_wait_for_their_state_and_failures_are_marked(tmp_path):
     assert by_step(rows["map/actors/a/failures"], "Points2D:labels") == [(12, ["crash"])]
     # the path joins the states that came: 9->10, then 10->12 over the lost one
     assert [s for s, _ in by_step(rows["map/actors/a/path"], "LineStrips2D:strips")] == [10, 12]
+
+
+def test_cameras_the_road_segment_summaries_and_iteration_metrics_are_recorded(router, tmp_path):
+    from common.codec import CameraMessage, RoadMessage, SummaryMessage, encode_camera, encode_road, encode_summary
+
+    lines = (np.array([[0, 0], [10, 0]], np.float32), np.array([[0, 4], [5, 4], [10, 5]], np.float32))
+    road = encode_road(RoadMessage("a", "track", lines))
+    frames = [np.full((84, 84), 40 * (i + 1), np.uint8) for i in range(3)]
+    summaries = [
+        SummaryMessage(f"a-0-{i}", "a", 0, "lbb", 10 * i, 10 * i + 9, 8 + i, 3, 5, 2, 100 + 8 * (i + 1)) for i in range(2)
+    ]
+    with open_session(router.client_options()) as pub:
+        # The actor's road is there before the monitor starts: the monitor must ask for it.
+        queryable = pub.declare_queryable(keys.actor_road(RUN, "a"), lambda q: q.reply(keys.actor_road(RUN, "a"), road))
+        with Running(router, tmp_path) as mon:
+            assert wait_until(lambda: mon.service.monitor.counters.roads == 1, timeout=10)
+            put_reliable(pub, keys.actor_road(RUN, "b"), encode_road(RoadMessage("b", "track", lines[:1])))  # same scenario: drawn once
+            for i, frame in enumerate(frames):
+                cam = CameraMessage("a", 0, 5 * i, i * 1.0, 0, "follow", i % 2, frame)
+                put_reliable(pub, keys.actor_camera(RUN, "a"), encode_camera(cam))
+            put_reliable(pub, keys.actor_camera(RUN, "b"), encode_camera(dataclasses.replace(cam, actor_id="a")))  # wrong key: refused
+            for s in summaries:
+                put_reliable(pub, keys.learner_segments(RUN), encode_summary(s))
+            line = {"iteration": 2, "iteration/distance_without_intervention": 123.5, "iteration/takeovers": 7, "iteration/losses/loss": 0.25}
+            put_reliable(pub, keys.metrics(RUN, "learner", "main"), encode_metrics("learner", "main", line))
+            c = mon.service.monitor.counters
+            assert wait_until(lambda: (c.cameras, c.summaries, c.metrics, c.refused) == (3, 2, 1, 1), timeout=10), c
+            assert wait_until(lambda: mon.service.received >= 8, timeout=5)
+        queryable.undeclare()
+    assert c.roads == 1
+    rows = read_rrd(tmp_path / RUN / "monitor.rrd")
+    strips = [r["LineStrips2D:strips"] for r in rows["map/road/track"] if r.get("LineStrips2D:strips") is not None]
+    assert len(strips) == 1 and [np.asarray(s).tolist() for s in strips[0]] == [line.tolist() for line in lines]
+    images = [r for r in rows["cameras/a"] if r.get("Image:buffer") is not None]
+    assert [r["step"] for r in images] == [0, 5, 10]
+    assert [set(np.asarray(r["Image:buffer"][0]).tolist()) for r in images] == [{40}, {80}, {120}]
+    boxes = by_step(rows["cameras/a/driver"], "Boxes2D:labels")
+    assert boxes == [(0, ["follow · policy"]), (5, ["follow · expert"]), (10, ["follow · policy"])]
+    colors = [c[0] for _, c in by_step(rows["cameras/a/driver"], "Boxes2D:colors")]
+    assert colors == [POLICY_COLOR, EXPERT_COLOR, POLICY_COLOR]
+    assert "cameras/b" not in rows
+    assert scalars(rows["learner/data/frames"]) == [108.0, 116.0]
+    assert scalars(rows["actors/a/frames_stored"]) == [8.0, 17.0]
+    texts = [r["TextLog:text"] for r in rows["learner/segments"] if r.get("TextLog:text") is not None]
+    assert texts[0] == ["a-0-0: 8 labelled (3 expert, 5 backtracked), lbb, steps 0-9, version 2"] and len(texts) == 2
+    assert scalars(rows["learner/iteration/distance_without_intervention"]) == [123.5]
+    assert scalars(rows["learner/iteration/takeovers"]) == [7.0]
+    assert scalars(rows["learner/iteration/losses/loss"]) == [0.25]
+    assert all(r.get("iteration") == 2 for r in rows["learner/iteration/takeovers"])
