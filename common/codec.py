@@ -860,7 +860,7 @@ _SUMMARY_FIELDS = tuple(f.name for f in dataclasses.fields(SummaryMessage))
 
 
 def _summary_from_body(body: dict) -> SummaryMessage:
-    segment_id = _ident(body["segment_id"], "summary.segment_id")
+    segment_id = _text(body["segment_id"], "summary.segment_id", max_chars=2 * MAX_ID_CHARS, empty_ok=False)
     where = f"summary of {segment_id}"
     mode = _text(body["mode"], f"{where}.mode", max_chars=16)
     if mode not in SEGMENT_MODES:

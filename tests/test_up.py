@@ -58,8 +58,12 @@ def test_up_runs_a_tiny_experiment_to_completion(tmp_path):
             distances.setdefault(path, []).extend(v[0] for v in values if v is not None)
     for car in ("car-0", "car-1"):
         assert f"map/actors/{car}/trajectory" in paths, sorted(paths)
+        assert f"cameras/{car}" in paths and f"cameras/{car}/driver" in paths and f"actors/{car}/frames_stored" in paths
         d = distances[f"actors/{car}/subgoal_distance"]
         assert len(d) > 10 and all(math.isfinite(x) and x >= 0 for x in d)
+    # the road once (both cars drive the racetrack), segment summaries, and each iteration's metrics
+    assert "map/road/racetrack" in paths and "learner/segments" in paths
+    assert {"learner/iteration/distance_without_intervention", "learner/iteration/takeovers", "learner/data/frames"} <= paths
 
 
 def test_term_stops_every_process_it_started(tmp_path):

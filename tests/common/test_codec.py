@@ -293,8 +293,27 @@ def test_segment_over_its_cap_is_refused_before_sending(monkeypatch):
 
 # -- fuzz -------------------------------------------------------------------------------
 
-DECODERS = (decode_segment, decode_state, decode_verdict, decode_ack, decode_metrics)
+from common.codec import (  # noqa: E402 - the monitor's messages, fuzzed with the rest
+    CameraMessage,
+    RoadMessage,
+    SummaryMessage,
+    decode_camera,
+    decode_road,
+    decode_summary,
+    encode_camera,
+    encode_road,
+    encode_summary,
+)
+
+CAMERA = CameraMessage("car-0", 3, 12, 2.4, 1, "left", 1, np.arange(64, dtype=np.uint8).reshape(8, 8))
+ROAD = RoadMessage("car-0", "racetrack", (np.array([[0, 0], [1, 2]], np.float32), np.array([[5, 5], [6, 6], [7, 8]], np.float32)))
+SUMMARY = SummaryMessage("car-0/3/12", "car-0", 3, "lbb", 12, 30, 15, 4, 5, 2, 900)
+
+DECODERS = (decode_segment, decode_state, decode_verdict, decode_ack, decode_metrics, decode_camera, decode_road, decode_summary)
 VALID = (
+    encode_camera(CAMERA),
+    encode_road(ROAD),
+    encode_summary(SUMMARY),
     SEGMENT,
     encode_segment(make_segment(n=3, stack=1, hw=(2, 2), seed=1)),
     STATE,
@@ -397,3 +416,28 @@ def test_schedule_and_report_round_trip_and_refusals():
         encode_report(dataclasses.replace(report, metrics={"distance": "far"}))
     with pytest.raises(CodecError):
         decode_report(encode_schedule(sched))
+
+
+def test_camera_road_and_summary_round_trip_and_refusals():
+    cam = decode_camera(encode_camera(CAMERA))
+    assert (cam.actor_id, cam.step, cam.command_name, cam.driver) == ("car-0", 12, "left", 1)
+    assert np.array_equal(cam.frame, CAMERA.frame)
+    with pytest.raises(CodecError, match="command"):
+        encode_camera(dataclasses.replace(CAMERA, command=4))
+    with pytest.raises(CodecError, match="ndim|dimensions"):
+        encode_camera(dataclasses.replace(CAMERA, frame=np.zeros((2, 8, 8), np.uint8)))
+    road = decode_road(encode_road(ROAD))
+    assert road.scenario == "racetrack" and [line.tolist() for line in road.lines] == [line.tolist() for line in ROAD.lines]
+    with pytest.raises(CodecError, match=">= 2 points"):
+        encode_road(dataclasses.replace(ROAD, lines=(np.zeros((1, 2), np.float32),)))
+    with pytest.raises(CodecError, match="finite"):
+        encode_road(dataclasses.replace(ROAD, lines=(np.array([[0, 0], [np.nan, 1]], np.float32),)))
+    body = raw(encode_road(ROAD))
+    body["lengths"] = {"dtype": "int64", "shape": [1], "data": np.array([4], "<i8").tobytes()}  # claims 4 of 5 points
+    with pytest.raises(CodecError, match="add up"):
+        decode_road(msgpack.packb(body, use_bin_type=True))
+    assert decode_summary(encode_summary(SUMMARY)) == SUMMARY
+    with pytest.raises(CodecError, match="mode"):
+        encode_summary(dataclasses.replace(SUMMARY, mode="all"))
+    with pytest.raises(CodecError, match="last_step"):
+        encode_summary(dataclasses.replace(SUMMARY, last_step=3))
