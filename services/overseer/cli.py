@@ -9,6 +9,7 @@ seen); the service is the same (services/overseer/service.py).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -33,20 +34,17 @@ def simulated_settings(
     """The profile's settings (default `car`) with the values given put over them; ValueError for an unknown profile."""
     from services.overseer.overseer import overseer_profile
 
-    settings = overseer_profile(profile or "car")
-    overrides = {
-        (settings.delay, "seconds"): delay,
-        (settings.delay, "jitter"): jitter,
-        (settings.danger, "horizon_s"): horizon,
-        (settings.danger, "ttc_s"): ttc,
-        (settings, "hold_s"): hold,
-        (settings, "seed"): seed,
-    }
-    # overseer_profile builds fresh objects on every call: setting their fields touches no one else's.
-    for (part, name), value in overrides.items():
-        if value is not None:
-            setattr(part, name, value)
-    return settings
+    base = overseer_profile(profile or "car")
+
+    def given(**values) -> dict:
+        return {name: value for name, value in values.items() if value is not None}
+
+    return dataclasses.replace(
+        base,
+        delay=dataclasses.replace(base.delay, **given(seconds=delay, jitter=jitter)),
+        danger=dataclasses.replace(base.danger, **given(horizon_s=horizon, ttc_s=ttc)),
+        **given(hold_s=hold, seed=seed),
+    )
 
 
 def overseer_command(
@@ -55,7 +53,7 @@ def overseer_command(
     profile: Annotated[str | None, typer.Option(help="Base settings: car (highway-env) or truck (the 1/10-scale truck); default car.", rich_help_panel=SIM)] = None,
     delay: Annotated[float | None, typer.Option(help="Median reaction delay k*, s (default: the profile's).", rich_help_panel=SIM)] = None,
     jitter: Annotated[float | None, typer.Option(help="Lognormal spread of the delay, 0 = constant (default: the profile's).", rich_help_panel=SIM)] = None,
-    horizon: Annotated[float | None, typer.Option(help="Danger: predicted lane departure within this many seconds (default: the profile's).", rich_help_panel=SIM)] = None,
+    horizon: Annotated[float | None, typer.Option(help="Danger: predicted lane departure within this many s (default: the profile's).", rich_help_panel=SIM)] = None,
     ttc: Annotated[float | None, typer.Option(help="Danger: time-to-collision below this many seconds (default: the profile's).", rich_help_panel=SIM)] = None,
     hold: Annotated[float | None, typer.Option(help="The expert keeps control until safe this long, s (default: the profile's).", rich_help_panel=SIM)] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the delay draws (default: the profile's).", rich_help_panel=SIM)] = None,
@@ -70,10 +68,18 @@ def overseer_command(
     ] = None,
     actor: Annotated[
         str | None,
-        typer.Option(help="The actor the person watches (default: the first one seen). Other actors get no verdict from here: run another overseer for them.", rich_help_panel=HUMAN),
+        typer.Option(
+            help="The actor the person watches (default: the first one seen). Other actors get no verdict from here: run another overseer for them.",
+            rich_help_panel=HUMAN,
+        ),
     ] = None,
     pace: Annotated[
-        bool, typer.Option("--pace/--no-pace", help="Hold each verdict until its step's time has come, so a lockstep simulator runs in real time; --no-pace for a real vehicle.", rich_help_panel=HUMAN)
+        bool,
+        typer.Option(
+            "--pace/--no-pace",
+            help="Hold each verdict until its step's time has come, so a lockstep simulator runs in real time; --no-pace for a real vehicle.",
+            rich_help_panel=HUMAN,
+        ),
     ] = True,
     steer_axis: Annotated[int | None, typer.Option(help="Gamepad axis that steers (default: 0, left stick X).", rich_help_panel=HUMAN)] = None,
     deadman_button: Annotated[int | None, typer.Option(help="Gamepad deadman button (default: 4, LB).", rich_help_panel=HUMAN)] = None,
@@ -119,7 +125,13 @@ def _run_human(run: str, overseer_id: str, device_spec: str, actor: str | None, 
     import logging
 
     from common import keys
-    from services.overseer.human import DeviceError, GamepadMapping, HumanOverseer, open_device, parse_device
+    from services.overseer.human import (
+        DeviceError,
+        GamepadMapping,
+        HumanOverseer,
+        open_device,
+        parse_device,
+    )
 
     try:
         parse_device(device_spec)

@@ -117,7 +117,7 @@ class ScriptedDevice:
         if self._fn is None:
             for t, control in script:
                 if not isinstance(control, ControlInput):
-                    raise ValueError(f"at {t} s: expected a ControlInput, got {type(control).__name__}")
+                    raise TypeError(f"at {t} s: expected a ControlInput, got {type(control).__name__}")
                 if not (math.isfinite(t) and t >= 0) or (self._times and t <= self._times[-1]):
                     raise ValueError(f"times must be finite, >= 0 and increasing; got {t} after {self._times[-1:]}")
                 self._times.append(float(t))
@@ -273,7 +273,8 @@ class GamepadDevice:
             raise DeviceError(f"gamepad {self.mapping.index} asked for, but only {count} attached: {names}")
         self._pad = pg.joystick.Joystick(self.mapping.index)
         self._check_mapping()
-        log.info("gamepad %r: steer axis %d, deadman button %d, brake button %s", self._pad.get_name(), self.mapping.steer_axis, self.mapping.deadman_button, self.mapping.brake_button)
+        m = self.mapping
+        log.info("gamepad %r: steer axis %d, deadman button %d, brake button %s", self._pad.get_name(), m.steer_axis, m.deadman_button, m.brake_button)
 
     def _check_mapping(self) -> None:
         m, axes, buttons = self.mapping, self._pad.get_numaxes(), self._pad.get_numbuttons()
@@ -350,7 +351,10 @@ class KeyboardDevice:
 
     def __init__(self, settings: KeyboardSettings | None = None, clock: Callable[[], float] = time.monotonic, size: tuple[int, int] = (420, 150)):
         if not has_display():
-            raise DeviceError("--device keyboard opens a window, but there is no display (DISPLAY and WAYLAND_DISPLAY are unset); use a gamepad or run where a window can be seen")
+            raise DeviceError(
+                "--device keyboard opens a window, but there is no display (DISPLAY and WAYLAND_DISPLAY are unset); "
+                "use a gamepad or run where a window can be seen"
+            )
         self.state, self.clock = KeyboardState(settings), clock
         pg = self._pg = _pygame()
         try:
@@ -361,7 +365,8 @@ class KeyboardDevice:
             raise DeviceError(f"cannot open the keyboard window: {e}") from e
         pg.display.set_caption("lfi overseer: hold SPACE to take over")
         s = self.state.settings
-        self._roles = {pg.key.key_code(name): role for role, names in (("deadman", s.deadman_keys), ("left", s.left_keys), ("right", s.right_keys), ("brake", s.brake_keys)) for name in names}
+        by_role = {"deadman": s.deadman_keys, "left": s.left_keys, "right": s.right_keys, "brake": s.brake_keys}
+        self._roles = {pg.key.key_code(name): role for role, names in by_role.items() for name in names}
         self._font = pg.font.Font(None, 26)
         self._last = clock()
         self._shown: ControlInput | None = None
@@ -385,13 +390,13 @@ class KeyboardDevice:
 
     def _draw(self, control: ControlInput) -> None:
         pg, screen = self._pg, self._screen
-        width, height = screen.get_size()
+        width = screen.get_width()
         screen.fill(_TAKEOVER_COLOUR if control.deadman else _IDLE_COLOUR)
         text = "YOU DRIVE: release SPACE to hand back" if control.deadman else "policy drives: hold SPACE to take over"
         screen.blit(self._font.render(text, True, (255, 255, 255)), (12, 12))
         # The steer bar grows from the centre line towards the side being steered to.
         centre, half = width // 2, width // 2 - 12
-        bar = int(round(control.steer * half))
+        bar = round(control.steer * half)
         pg.draw.rect(screen, (255, 255, 255), pg.Rect(min(centre, centre + bar), 60, abs(bar) + 2, 30))
         pg.draw.line(screen, (200, 200, 200), (centre, 55), (centre, 95), 2)
         if control.brake:

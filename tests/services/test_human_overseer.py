@@ -1,0 +1,414 @@
+"""The human overseer: a scripted person's verdicts, the devices' readings, and the service on a real bus.
+
+A `ScriptedDevice` on a clock the test moves stands in for the person, so every
+verdict is known in advance: takeover on exactly the steps where the deadman is held,
+with the scripted [steer, brake]. Steer out of [-1, 1] is refused where an input is
+made (`ControlInput`); a gamepad clips its raw stick readings before making one. The
+pygame devices run in a subprocess with SDL's dummy video driver, so no display is
+needed and this process's pygame (highway-env renders with it) is left alone. The bus
+test runs `OverseerService` with a `HumanOverseer` behind a Zenoh router on loopback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import queue
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+from zenoh_helpers import RouterThread, wait_until
+
+from common import keys
+from common.bus import open_session, put_reliable
+from common.codec import decode_verdict, encode_state
+from common.driving import Features
+from services.cli import app
+from services.overseer.cli import simulated_settings
+from services.overseer.human import (
+    RELEASED,
+    ControlInput,
+    DeviceError,
+    GamepadMapping,
+    HumanOverseer,
+    KeyboardState,
+    ScriptedDevice,
+    _Pacer,
+    has_display,
+    load_script,
+    parse_device,
+)
+from services.overseer.overseer import overseer_profile
+from services.overseer.service import OverseerService
+
+REPO = Path(__file__).resolve().parents[2]
+RUN = "human-test"
+
+SAFE = Features(
+    step=0, sim_time=0.0, distance=0.0, speed=10.0, command=0, lateral_offset=0.0, heading_error=0.0,
+    lane_width=4.0, corridor_lo=-2.0, corridor_hi=2.0, curvature=0.0, gap=200.0, ttc=100.0,
+    clear_left=10.0, clear_right=10.0, on_road=True, crashed=False, x=0.0, y=0.0, heading=0.0,
+    yaw_rate=0.0, target_speed=10.0, max_steering=0.785, wheelbase_half=2.5,
+)  # fmt: skip
+
+# Steps are 0.2 s apart (5 Hz); step s is at s / 5 seconds of the script.
+TIMELINE = [
+    (1.0, ControlInput(deadman=True, steer=0.4)),
+    (1.6, ControlInput(deadman=True, steer=-0.6, brake=True)),
+    (2.0, RELEASED),
+]
+HELD = {5: (0.4, 0.0), 6: (0.4, 0.0), 7: (0.4, 0.0), 8: (-0.6, 1.0), 9: (-0.6, 1.0)}
+"""step -> the action the person commands; every other step is the policy's."""
+
+
+def at(step: int) -> Features:
+    return dataclasses.replace(SAFE, step=step, sim_time=step / 5)
+
+
+class FakeTime:
+    """A clock that moves only when told to (or when slept on)."""
+
+    def __init__(self):
+        self.now = 0.0
+        self.slept: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.slept.append(seconds)
+        self.now += seconds
+
+
+def scripted_person(clock: FakeTime, **kwargs) -> HumanOverseer:
+    return HumanOverseer(ScriptedDevice(TIMELINE, clock=clock), pace=False, clock=clock, sleep=clock.sleep, **kwargs)
+
+
+# -- the verdicts -------------------------------------------------------------------------
+
+
+def test_takeover_on_exactly_the_steps_the_deadman_is_held_with_the_scripted_action():
+    clock = FakeTime()
+    person = scripted_person(clock, actor="car-0")
+    verdicts = []
+    for step in range(15):
+        clock.now = step / 5
+        verdicts.append(person.judge("car-0", 3, at(step)))
+    assert [v.step for v in verdicts] == list(range(15))
+    assert all(v.episode == 3 for v in verdicts)
+    assert [s for s, v in enumerate(verdicts) if v.takeover] == sorted(HELD)
+    assert [s for s, v in enumerate(verdicts) if v.danger] == sorted(HELD)  # danger is the deadman
+    for step, v in enumerate(verdicts):
+        if step in HELD:
+            assert v.action.dtype == np.float32
+            np.testing.assert_array_equal(v.action, np.array(HELD[step], np.float32))
+        else:
+            assert v.action is None
+
+
+def test_a_demonstration_step_is_the_persons_whatever_the_deadman():
+    clock = FakeTime()
+    person = HumanOverseer(ScriptedDevice([(0.0, ControlInput(steer=-0.25, brake=True))], clock=clock), pace=False, clock=clock)
+    v = person.judge("car-0", 0, at(0), demonstrate=True)
+    assert v.takeover and not v.danger  # nobody pressed the deadman: the person just drives
+    np.testing.assert_array_equal(v.action, np.array([-0.25, 1.0], np.float32))
+    assert not person.judge("car-0", 0, at(1)).takeover
+
+
+def test_steer_out_of_range_is_refused_where_an_input_is_made():
+    for bad in (1.5, -1.01, math.nan, math.inf):
+        with pytest.raises(ValueError, match="steer"):
+            ControlInput(deadman=True, steer=bad)
+    with pytest.raises(ValueError, match="bools"):
+        ControlInput(deadman=1)
+    # A script that makes one while the car drives stops the overseer (a DeviceError is not a
+    # ValueError, so the service does not drop it as a bad state): nobody can take over.
+    clock = FakeTime()
+    person = HumanOverseer(ScriptedDevice(lambda t: ControlInput(deadman=True, steer=2.0 * t), clock=clock), pace=False, clock=clock)
+    assert person.judge("car-0", 0, at(0)).action.tolist() == [0.0, 0.0]
+    clock.now = 1.0
+    with pytest.raises(DeviceError, match="outside"):
+        person.judge("car-0", 0, at(5))
+    assert not issubclass(DeviceError, ValueError)
+
+
+def test_a_gamepad_clips_its_raw_readings_and_has_a_dead_zone():
+    m = GamepadMapping(dead_zone=0.1, brake_axis=5)
+    axes, buttons = {0: 0.0, 5: -1.0}, {4: False, 0: False}
+    read = lambda: m.read(axes.__getitem__, buttons.__getitem__)
+    assert read() == RELEASED
+    axes[0] = 0.09
+    assert read().steer == 0.0  # inside the dead zone
+    axes[0] = 0.55
+    assert read().steer == pytest.approx(0.5)  # rescaled past the dead zone
+    axes[0], buttons[4] = -1.03, True  # an uncalibrated stick overshoots: clipped
+    assert read() == ControlInput(deadman=True, steer=-1.0)
+    axes[5] = 0.8  # the trigger past its threshold brakes
+    assert read().brake
+    axes[5], buttons[0] = -1.0, True
+    assert read().brake
+    assert GamepadMapping(invert_steer=True).read({0: 0.55}.__getitem__, lambda b: False).steer == pytest.approx(-0.5)
+    with pytest.raises(ValueError):
+        GamepadMapping(dead_zone=1.0)
+
+
+def test_keyboard_arrows_ramp_the_steer_and_release_it_back_to_centre():
+    k = KeyboardState()  # 2.5 / s towards lock, 5 / s back to centre
+    k.press("right")
+    assert k.read(0.2).steer == pytest.approx(0.5)
+    assert k.read(0.4).steer == 1.0  # never past full lock
+    k.press("left")  # both arrows: back to centre
+    assert k.read(0.1).steer == pytest.approx(0.5)
+    k.release("left")
+    k.release("right")
+    k.press("deadman")
+    k.press("brake")
+    assert k.read(0.2) == ControlInput(deadman=True, steer=0.0, brake=True)
+    k.release_all()
+    assert k.read(0.0) == RELEASED
+
+
+def test_one_vehicle_is_watched_and_steps_must_advance():
+    clock = FakeTime()
+    person = scripted_person(clock)  # no actor named: the first one seen
+    assert person.judge("car-1", 0, at(0)).step == 0
+    assert person.watches("car-1") and not person.watches("car-0")
+    with pytest.raises(ValueError, match="not watched"):
+        person.judge("car-0", 0, at(0))
+    with pytest.raises(ValueError, match="judged after"):
+        person.judge("car-1", 0, at(0))
+    assert person.judge("car-1", 1, at(0)).episode == 1  # a new episode starts again at step 0
+    person.forget("car-1")  # car-1 went: the next vehicle seen is watched
+    assert person.watches("car-0") and not person.watches("car-1")
+    named = scripted_person(clock, actor="car-7")
+    assert not named.watches("car-0")
+    named.forget("car-7")
+    assert named.watches("car-7") and not named.watches("car-0")  # a named actor stays the one watched
+
+
+def test_pacing_holds_a_lockstep_simulator_to_real_time_without_bursts():
+    clock, polls = FakeTime(), []
+
+    class Counting(ScriptedDevice):
+        def poll(self):
+            polls.append(clock.now)
+            return super().poll()
+
+    person = HumanOverseer(Counting(TIMELINE, clock=clock), pace=True, clock=clock, sleep=clock.sleep)
+    for step in range(11):  # the simulator answers instantly: only the pacer moves the clock
+        person.judge("car-0", 0, at(step))
+    assert clock.now == pytest.approx(2.0)  # 10 steps of 0.2 s
+    assert max(clock.slept) <= 0.02 + 1e-9 and len(polls) > 11  # the device is read while a step waits
+    clock.now += 5.0  # a slow step: late, so the next ones are not caught up in a burst
+    start = clock.now
+    person.judge("car-0", 0, at(11))
+    person.judge("car-0", 0, at(12))
+    assert clock.now == pytest.approx(start + 0.2)
+    # A real-time vehicle's states come after their time: never held.
+    pacer, wall = _Pacer(clock), FakeTime()
+    pacer.clock = wall
+    for step in range(5):
+        wall.now = step / 5 + 0.03
+        assert pacer.wait_s(step / 5) == 0.0
+
+
+# -- script files and device names ------------------------------------------------------------
+
+
+def test_script_files_are_read_and_checked(tmp_path):
+    path = tmp_path / "demo.json"
+    path.write_text(json.dumps({"period": 3.0, "timeline": [{"t": 0}, {"t": 1.0, "deadman": True, "steer": 0.5}, {"t": 2, "brake": True}]}))
+    timeline, period = load_script(path)
+    assert period == 3.0
+    assert timeline == [(0.0, RELEASED), (1.0, ControlInput(True, 0.5)), (2.0, ControlInput(brake=True))]
+    clock = FakeTime()
+    device = ScriptedDevice.from_file(path, clock=clock)
+    clock.now = 4.5  # the timeline repeats every 3 s
+    assert device.poll() == ControlInput(True, 0.5)
+    bad = {
+        "steer.json": [{"t": 0, "deadman": True, "steer": 1.5}],
+        "order.json": [{"t": 1}, {"t": 0.5}],
+        "keys.json": [{"t": 0, "throttle": 1}],
+        "empty.json": [],
+        "syntax.json": "[{",
+    }
+    for name, doc in bad.items():
+        (tmp_path / name).write_text(doc if isinstance(doc, str) else json.dumps(doc))
+        with pytest.raises(DeviceError, match=name):
+            load_script(tmp_path / name)
+    with pytest.raises(DeviceError, match="cannot read"):
+        load_script(tmp_path / "missing.json")
+
+
+def test_device_names_and_displays():
+    assert parse_device("gamepad") == ("gamepad", None)
+    assert parse_device("script:a/b.json") == ("script", "a/b.json")
+    for bad in ("joystick", "script:", ""):
+        with pytest.raises(ValueError, match="unknown device"):
+            parse_device(bad)
+    if sys.platform not in ("darwin", "win32"):
+        assert not has_display({})
+        assert has_display({"DISPLAY": ":0"}) and has_display({"SDL_VIDEODRIVER": "dummy"})
+
+
+def run_pygame(script: str, env: dict) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER")} | env
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, env=env, capture_output=True, text=True, timeout=30, check=False)
+
+
+def test_keyboard_window_reads_key_events_and_forgets_them_when_it_loses_focus():
+    script = """
+        from services.overseer.human import ControlInput, KeyboardDevice, KeyboardSettings
+        import pygame
+
+        t = [0.0]
+        device = KeyboardDevice(KeyboardSettings(steer_rate=float("inf"), centre_rate=float("inf")), clock=lambda: t[0])
+        device.poll()  # the window's own start-up events
+        post = lambda kind, **kw: pygame.event.post(pygame.event.Event(kind, **kw))
+        post(pygame.KEYDOWN, key=pygame.K_SPACE)
+        post(pygame.KEYDOWN, key=pygame.K_RIGHT)
+        assert device.poll() == ControlInput(deadman=True, steer=1.0), device.state.held
+        post(pygame.KEYUP, key=pygame.K_RIGHT)
+        post(pygame.KEYDOWN, key=pygame.K_b)
+        assert device.poll() == ControlInput(deadman=True, steer=0.0, brake=True)
+        post(pygame.WINDOWFOCUSLOST)
+        assert device.poll() == ControlInput()
+        post(pygame.QUIT)
+        try:
+            device.poll()
+        except RuntimeError as e:
+            print("stopped:", e)
+        device.close()
+    """
+    out = run_pygame(script, {"SDL_VIDEODRIVER": "dummy"})
+    assert out.returncode == 0, out.stderr
+    assert "stopped: the keyboard window was closed" in out.stdout
+
+
+def test_devices_say_clearly_what_is_missing():
+    script = """
+        from services.overseer.human import DeviceError, GamepadDevice, KeyboardDevice
+        for make in (KeyboardDevice, GamepadDevice):
+            try:
+                make().close()
+                print(make.__name__, "opened")  # a gamepad is attached to this machine
+            except DeviceError as e:
+                print(make.__name__, "refused:", e)
+    """
+    out = run_pygame(script, {})
+    assert out.returncode == 0, out.stderr
+    if sys.platform not in ("darwin", "win32"):
+        assert "KeyboardDevice refused: --device keyboard opens a window, but there is no display" in out.stdout
+    if "GamepadDevice opened" not in out.stdout:
+        assert "GamepadDevice refused: no gamepad attached" in out.stdout
+
+
+# -- on the bus -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def router():
+    with RouterThread() as r:
+        yield r
+
+
+def test_the_service_answers_the_watched_actor_only(router):
+    clock = FakeTime()
+    with open_session(router.client_options()) as service_session, open_session(router.client_options()) as client:
+        person = HumanOverseer(ScriptedDevice(TIMELINE, clock=clock), actor="car-0", pace=False)
+        service = OverseerService(service_session, RUN, overseer_id="human", overseer=person)
+        with pytest.raises(ValueError, match="not both"):
+            OverseerService(service_session, RUN, overseer_profile("car"), "x", overseer=person)
+        got: queue.Queue = queue.Queue()
+        sub = client.declare_subscriber(f"lfi/{RUN}/overseer/*/command", lambda s: got.put((str(s.key_expr), *decode_verdict(s.payload.to_bytes()))))
+        stop = threading.Event()
+        thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            # Both directions routed before the first state: its verdict must not be lost.
+            states = client.declare_publisher(keys.actor_state(RUN, "car-0"))
+            commands = service_session.declare_publisher(keys.overseer_command(RUN, "car-0"))
+            assert wait_until(lambda: states.matching_status.matching and commands.matching_status.matching, timeout=5)
+            states.undeclare()
+            commands.undeclare()
+            verdicts = []
+            for step in range(16):  # lockstep, as an actor: the person's clock is set before each state
+                clock.now = step / 5
+                put_reliable(client, keys.actor_state(RUN, "car-1"), encode_state("car-1", 0, at(step), policy_version=0, driver=0))
+                put_reliable(client, keys.actor_state(RUN, "car-0"), encode_state("car-0", 2, at(step), policy_version=0, driver=0), express=True)
+                verdicts.append(got.get(timeout=5))
+            # car-1's states were sent first each time: a verdict for one would have come first.
+            assert {(key, actor) for key, actor, _ in verdicts} == {(keys.overseer_command(RUN, "car-0"), "car-0")}
+            assert [v.step for _, _, v in verdicts] == list(range(16))
+            assert all(v.episode == 2 for _, _, v in verdicts)
+            assert [v.step for _, _, v in verdicts if v.takeover] == sorted(HELD)
+            for _, _, v in verdicts:
+                assert v.action is None if v.step not in HELD else np.array_equal(v.action, np.array(HELD[v.step], np.float32))
+            assert got.empty()
+            assert dataclasses.astuple(service.counters) == (16, 16, len(HELD), 0)
+        finally:
+            stop.set()
+            thread.join(5)
+            sub.undeclare()
+    assert not thread.is_alive()
+
+
+# -- the command line -------------------------------------------------------------------------
+
+
+def test_help_lists_the_human_and_profile_flags():
+    result = CliRunner().invoke(app, ["overseer", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    for flag in ("--human", "--device", "--actor", "--profile", "--pace", "--no-pace", "--deadman-button", "--steer-axis", "--brake-button", "--dead-zone", "--delay"):
+        assert flag in result.output
+
+
+def test_flags_of_the_other_kind_of_overseer_are_refused_before_anything_starts():
+    runner = CliRunner()
+    for args, words in (
+        (["--device", "keyboard"], "need --human"),
+        (["--actor", "car-0"], "need --human"),
+        (["--human", "--delay", "0.3"], "do not apply to a person"),
+        (["--human", "--device", "mouse"], "unknown device"),
+        (["--human", "--actor", "a/b"], "actor id"),
+        (["--profile", "bus"], "unknown overseer profile"),
+    ):
+        result = runner.invoke(app, ["overseer", *args], env={"COLUMNS": "200"})
+        assert result.exit_code == 2, (args, result.output)
+        assert words in " ".join(result.output.split()), (args, result.output)
+
+
+def test_explicit_flags_override_the_profile_and_only_they_do():
+    truck = overseer_profile("truck")
+    assert simulated_settings() == overseer_profile("car")
+    assert simulated_settings("truck") == truck
+    s = simulated_settings("truck", delay=0.3, ttc=0.9, seed=4)
+    assert (s.delay.seconds, s.danger.ttc_s, s.seed) == (0.3, 0.9, 4)
+    assert s.danger.min_gap_m == truck.danger.min_gap_m and s.handback_clearance_m == truck.handback_clearance_m
+    assert s.danger.horizon_s == truck.danger.horizon_s and s.hold_s == truck.hold_s and s.expert == truck.expert
+    with pytest.raises(ValueError):
+        simulated_settings("bus")
+
+
+def test_help_imports_neither_pygame_nor_numpy():
+    script = """
+        import sys
+        from services.cli import app
+        sys.argv = ["lfi", "overseer", "--help"]
+        try:
+            app()
+        except SystemExit:
+            pass
+        print("pygame" in sys.modules, "numpy" in sys.modules)
+    """
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, capture_output=True, text=True, timeout=30, check=False)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("False False")
