@@ -9,7 +9,8 @@ pose for the `Features` the overseer and the metrics read. Usage::
 
     settings = load_truck_settings("deploy/truck.toml")     # see deploy/truck.example.toml
     with TruckVehicle(settings) as truck:                    # neutral pulses, cameras, watchdog
-        overseer_link.on_verdict(lambda v: truck.watchdog.feed())   # every verdict or heartbeat
+        # wire truck.watchdog.feed to the overseer link: called on every verdict or heartbeat
+        truck.command = "path"                               # c_t, set by the operator or the actor
         ob = truck.start_episode()
         while ob.end_reason is None:                         # "estop" or "time_limit"
             applied = truck.send_action(policy.act(ob.policy_input()))
@@ -52,7 +53,14 @@ from pathlib import Path
 
 import numpy as np
 
-from common.driving import BRAKE, STEER, TRUCK_COMMAND_NAMES, TRUCK_PATH, Features, validate_action
+from common.driving import (
+    BRAKE,
+    STEER,
+    TRUCK_COMMAND_NAMES,
+    TRUCK_PATH,
+    Features,
+    validate_action,
+)
 from services.actor.truck_io import (
     MAESTRO_CHANNELS,
     PULSE_RANGE_US,
@@ -232,10 +240,9 @@ class CameraSettings:
 
     def __post_init__(self):
         _require(self.kind in CAMERA_KINDS, f"kind must be one of {CAMERA_KINDS}, got {self.kind!r}")
-        stray = sorted(n for n in _CAMERA_KEYS if False) or sorted(
-            f.name for f in dataclasses.fields(self) if f.name != "kind" and getattr(self, f.name) is not None and f.name not in _CAMERA_KEYS[self.kind]
-        )
-        _require(not stray, f"{', '.join(stray)} not used by a {self.kind} camera (it takes {', '.join(sorted(_CAMERA_KEYS[self.kind]))})")
+        used = _CAMERA_KEYS[self.kind] | {"kind"}
+        stray = sorted(f.name for f in dataclasses.fields(self) if f.name not in used and getattr(self, f.name) is not None)
+        _require(not stray, f"{', '.join(stray)} not used by kind {self.kind!r} (it takes {', '.join(sorted(_CAMERA_KEYS[self.kind]))})")
         _require(self.kind != "replay" or bool(self.path), "path is required for a replay camera")
         for name in ("width", "height", "fps"):
             value = getattr(self, name)
@@ -449,7 +456,12 @@ class Watchdog:
 
     def trip(self, reason: str) -> None:
         """Brake now; the next feed clears it."""
-        self._trip(reason, time.monotonic())
+        with self._lock:
+            first = self._trip_reason is None
+            if first:
+                self._trip_reason, self._tripped_at = reason, time.monotonic()
+        if first:
+            log.warning("watchdog tripped: %s; braking", reason)
         self._brake(reason)
 
     def estop(self, reason: str = "operator") -> None:
@@ -486,20 +498,11 @@ class Watchdog:
     def reason(self) -> str | None:
         """Why the truck is braked (the e-stop's reason first), or None."""
         with self._lock:
-            return self._estop_reason and f"e-stop: {self._estop_reason}" or self._trip_reason
+            if self._estop_reason is not None:
+                return f"e-stop: {self._estop_reason}"
+            return self._trip_reason
 
     # -- internals ------------------------------------------------------------------------
-    def _trip(self, reason: str, now: float) -> bool:
-        """Enter the tripped state; True if it was not tripped before (log once per trip)."""
-        with self._lock:
-            first = self._trip_reason is None
-            self._trip_reason = reason if first else self._trip_reason
-            if first:
-                self._tripped_at = now
-        if first:
-            log.warning("watchdog tripped: %s; braking", reason)
-        return first
-
     def _brake(self, reason: str) -> None:
         try:
             self._on_brake(reason)
@@ -508,19 +511,30 @@ class Watchdog:
 
     def _run(self) -> None:
         while not self._stopping.wait(self._wait_s()):
-            now = time.monotonic()
-            with self._lock:
-                silent = now - self._last_feed
-                due = silent >= self.timeout_s and self._trip_reason is None
-            if due and self._trip(f"no heartbeat for {silent:.3f} s (limit {self.timeout_s:.3f} s)", now):
-                self._brake(self._trip_reason or "timeout")
+            reason = self._check_timeout(time.monotonic())
+            if reason is not None:
+                log.warning("watchdog tripped: %s; braking", reason)
+                self._brake(reason)
+
+    def _check_timeout(self, now: float) -> str | None:
+        """Trip if the feed is overdue; the reason if this call tripped it."""
+        # Check and trip under one lock: a feed arriving in between must not be overruled.
+        with self._lock:
+            silent = now - self._last_feed
+            if silent < self.timeout_s or self._trip_reason is not None:
+                return None
+            self._trip_reason = f"no heartbeat for {silent:.3f} s (limit {self.timeout_s:.3f} s)"
+            self._tripped_at = now
+            return self._trip_reason
 
     def _wait_s(self) -> float:
         # Sleep to the deadline if it is sooner than the next poll: the brake then comes
         # within a millisecond or two of watchdog_s, not up to a poll period later.
         with self._lock:
+            if self._trip_reason is not None:
+                return self.poll_s
             remaining = self._last_feed + self.timeout_s - time.monotonic()
-        return min(self.poll_s, max(remaining, 0.001)) if self._trip_reason is None else self.poll_s
+        return min(self.poll_s, max(remaining, 0.001))
 
 
 # -- dead reckoning ------------------------------------------------------------------

@@ -87,7 +87,7 @@ def steering_pulse(steer: float, centre_us: float, min_us: float, max_us: float,
 
 def _round_half_up(x: float) -> int:
     # Python's round() goes half-to-even; a pulse must not depend on the parity of its neighbour.
-    return int(math.floor(x + 0.5))
+    return math.floor(x + 0.5)
 
 
 def maestro_set_target(channel: int, pulse_us: float) -> bytes:
