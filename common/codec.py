@@ -50,6 +50,7 @@ MAX_MESSAGE_BYTES = {
     "camera": 2 * 1024 * 1024,
     "road": 4 * 1024 * 1024,
     "summary": 64 * 1024,
+    "estop": 4 * 1024,
 }
 """Largest payload accepted (and produced) per message kind, bytes."""
 
@@ -903,3 +904,27 @@ def encode_summary(msg: SummaryMessage) -> bytes:
 @_on_receipt("summary")
 def decode_summary(data: bytes) -> SummaryMessage:
     return _summary_from_body(_unpack(data, "summary", _SUMMARY_FIELDS))
+
+
+# -- e-stop (anyone -> actor) --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EstopMessage:
+    """Stop vehicle `actor_id` now and keep it stopped, for `actor/<id>/estop`."""
+
+    actor_id: str
+    reason: str = "operator"
+
+
+def _estop_from_body(body: dict) -> EstopMessage:
+    return EstopMessage(actor_id=_ident(body["actor_id"], "estop.actor_id"), reason=_text(body["reason"], "estop.reason", max_chars=200))
+
+
+def encode_estop(msg: EstopMessage) -> bytes:
+    return _pack("estop", dataclasses.asdict(_estop_from_body(dataclasses.asdict(msg))))
+
+
+@_on_receipt("estop")
+def decode_estop(data: bytes) -> EstopMessage:
+    return _estop_from_body(_unpack(data, "estop", ("actor_id", "reason")))

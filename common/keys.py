@@ -63,6 +63,11 @@ def actor_road(run: str, actor_id: str) -> str:
     return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/road"
 
 
+def actor_estop(run: str, actor_id: str) -> str:
+    """``lfi/<run>/actor/<id>/estop``: stop that vehicle now and keep it stopped (`lfi estop`)."""
+    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/estop"
+
+
 def overseer_command(run: str, actor_id: str) -> str:
     """``lfi/<run>/overseer/<id>/command``: the overseer's verdicts for actor ``<id>``."""
     return f"{_root(run)}/overseer/{validate_name(actor_id, 'actor id')}/command"

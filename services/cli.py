@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from services.actor.cli import actor_command, rollout_command
+from services.actor.cli import actor_command, estop_command, rollout_command
 from services.learner.cli import experiment_command, learner_command
 from services.monitor.cli import monitor_command
 from services.overseer.cli import overseer_command
@@ -23,6 +23,7 @@ app.command("router")(router_command)
 app.command("learner")(learner_command)
 app.command("overseer")(overseer_command)
 app.command("actor")(actor_command)
+app.command("estop")(estop_command)
 app.command("monitor")(monitor_command)
 app.command("bench")(bench_command)
 

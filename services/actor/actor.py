@@ -133,12 +133,16 @@ class Actor:
         episode ends ("overseer_silent"); the next one starts once the overseer answers."""
         self.metrics = MetricsTracker()
         self.clock: RealTimeClock | None = None
+        self.last_end_reason: str | None = None
 
     def run(self, seconds: float) -> RolloutMetrics:
         """Drive whole episodes until `seconds` of driving time have passed; the last is cut short."""
         driven = 0.0
         while driven < seconds - 1e-9:
             driven += self.run_episode(max_seconds=seconds - driven)
+            if self.last_end_reason == "estop":
+                log.error("%s: e-stopped; no more driving until a person resets it", self.actor_id)
+                break
         return self.metrics.result()
 
     def run_episode(self, max_seconds: float = float("inf")) -> float:
@@ -210,6 +214,7 @@ class Actor:
             log.info("%s: episode %d ended in a %s despite the overseer at t=%.1fs", self.actor_id, episode, reason, features.sim_time)
         if realtime:
             self.vehicle.stop()
+        self.last_end_reason = reason
         self.metrics.end_episode(reason)
         for adder in self.adders:
             adder.reset()

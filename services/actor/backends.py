@@ -81,7 +81,7 @@ def backend_info(settings: BackendSettings) -> BackendInfo:
 
 
 def make_vehicle(settings: BackendSettings, seed: int):
-    """A new, connected-on-enter `Vehicle` whose first episode uses `seed` (simulators)."""
+    """A new `Vehicle` (connected on `connect()` or on entering it) whose first episode uses `seed` (simulators)."""
     if settings.backend == "highway":
         from services.actor.highway import highway_vehicle
 
@@ -92,4 +92,6 @@ def make_vehicle(settings: BackendSettings, seed: int):
         return truck_sim_vehicle(seed=seed, scenario=settings.truck_scenario, realtime=settings.realtime)
     from services.actor.truck import TruckVehicle, load_truck_settings
 
-    return TruckVehicle(load_truck_settings(settings.truck_settings), first_episode=seed)
+    # The truck's episode ids come from its clock (or the settings' first_episode), not
+    # from the seed: a restarted truck must never reuse one.
+    return TruckVehicle(load_truck_settings(settings.truck_settings))

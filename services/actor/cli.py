@@ -115,3 +115,24 @@ def actor_command(
     )
     with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:
         ActorService(session, settings).run(stop)
+
+
+def estop_command(
+    actor_id: Annotated[str, typer.Argument(help="The actor (vehicle) to stop.")],
+    run: Annotated[str, typer.Option(help="Run name: the key space lfi/<run>.")] = "default",
+    reason: Annotated[str, typer.Option(help="Why: it goes to the actor's log.")] = "operator",
+    connect: bus.ConnectOption = None,
+    listen: bus.ListenOption = None,
+    mode: bus.ModeOption = None,
+    zenoh_config: bus.ZenohConfigOption = None,
+):
+    """Emergency stop: the vehicle brakes and centres its steering at once and its actor ends.
+    A real truck stays braked (its watchdog latches) until its actor is restarted."""
+    from common import keys
+    from common.bus import put_reliable
+    from common.codec import EstopMessage, encode_estop
+
+    payload = encode_estop(EstopMessage(actor_id=keys.validate_name(actor_id, "actor id"), reason=reason))
+    with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:
+        put_reliable(session, keys.actor_estop(run, actor_id), payload, express=True)
+    typer.echo(f"e-stop sent to {actor_id} (run {run})")

@@ -43,6 +43,7 @@ from common.codec import (
     RoadMessage,
     ScheduleMessage,
     decode_ack,
+    decode_estop,
     decode_schedule,
     decode_verdict,
     decode_weights,
@@ -182,6 +183,8 @@ class BusOverseerLink:
 
     def latest(self, episode: int) -> Verdict | None:
         """Real time: the newest verdict that has arrived for `episode` (the latest one wins)."""
+        if self.stop.is_set():
+            raise Stopped
         while (verdict := self._next(timeout=0.0)) is not None:
             self._newest = verdict
         v = self._newest
@@ -381,6 +384,10 @@ class ActorService:
         self.policy = LearnedPolicy(self.model_settings)
         self._reports: dict[tuple[int, str], ReportMessage] = {}
         self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
+        self.vehicle = None
+        """The vehicle being driven now (None between phases)."""
+        self.estopped: str | None = None
+        self._estop_sub = session.declare_subscriber(keys.actor_estop(s.run, s.actor_id), self._on_estop)
         clock = "real time" if self.info.realtime else "lockstep"
         log.info("actor %s drives %s (%s, %d commands, seed %d), spool %s", s.actor_id, s.vehicle.backend, clock, len(self.info.commands), s.seed, spool)
 
@@ -441,6 +448,7 @@ class ActorService:
 
         vehicle = make_vehicle(s.vehicle, seed)
         vehicle.connect()
+        self.vehicle = vehicle
         watchdog = getattr(vehicle, "watchdog", None)
         self.link.on_verdict = None if watchdog is None else watchdog.feed
         self.weights.on_refused = None if watchdog is None else (lambda reason: watchdog.trip(f"weights refused: {reason}"))
@@ -466,6 +474,7 @@ class ActorService:
             metrics = actor.run(schedule.minutes * 60.0)
         finally:
             self.link.on_verdict = self.weights.on_refused = None
+            self.vehicle = None
             vehicle.disconnect()
         elapsed = time.perf_counter() - start
         rtt = sorted(self.link.round_trips) or [0.0]
@@ -499,7 +508,27 @@ class ActorService:
             delay = min(2 * delay, 5.0)
         raise Stopped
 
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        """On Zenoh's thread, at once: brake (and latch, on a vehicle that can), then stop the actor.
+        The vehicle stays stopped; restart the actor to drive again."""
+        try:
+            msg = decode_estop(sample.payload.to_bytes())
+            if msg.actor_id != self.settings.actor_id:
+                raise CodecError(f"an e-stop for {msg.actor_id!r} on the key of {self.settings.actor_id!r}")
+        except CodecError as e:
+            log.error("dropped a malformed e-stop on %s: %s", sample.key_expr, e)
+            return
+        vehicle = self.vehicle
+        if vehicle is not None and hasattr(vehicle, "estop"):
+            vehicle.estop(msg.reason)  # the truck latches its watchdog: braked until a person resets it
+        elif vehicle is not None:
+            vehicle.stop()
+        self.estopped = msg.reason
+        log.error("E-STOP (%s): the vehicle is stopped and the actor ends; restart it to drive again", msg.reason)
+        self.stop.set()
+
     def close(self) -> None:
+        self._estop_sub.undeclare()
         for part in (self.shipper, self.link, self.weights, self.schedule, self.telemetry):
             part.close()
         self._token.undeclare()
