@@ -5,7 +5,8 @@
 # runs/<run>/ (config.json, metrics.jsonl, dataset/, checkpoints/, spool/, logs/<service>.log).
 # Ctrl-C or TERM stops every process this script started.
 #
-#   deploy/up.sh [--actors N] [--scenario highway|racetrack] [--policy subgoal|branched]
+#   deploy/up.sh [--actors N] [--backend highway|truck-sim] [--scenario highway|racetrack]
+#                [--truck-scenario mixed|path|pedestrian|confront|cross] [--policy subgoal|branched]
 #                [--collect lbb|col|demo] [--iterations N] [--minutes-per-iteration M]
 #                [--bc-minutes M] [--bc-steps N] [--train-steps N] [--schedule sync|async]
 #                [--delay S] [--run NAME] [--runs-dir DIR] [--port P] [--seed S]
@@ -14,13 +15,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-actors=2 scenario=highway policy=subgoal collect=lbb iterations=4 minutes=1.5 bc_minutes=3
+actors=2 backend=highway scenario=highway truck_scenario=mixed policy=subgoal collect=lbb iterations=4 minutes=1.5 bc_minutes=3
 bc_steps=400 train_steps=250 schedule=sync delay=0.5 run="" runs_dir=runs port=7447 seed=0 connect="" viewer=none
-usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --actors) actors=$2; shift 2 ;;
+    --backend) backend=$2; shift 2 ;;
     --scenario) scenario=$2; shift 2 ;;
+    --truck-scenario) truck_scenario=$2; shift 2 ;;
     --policy) policy=$2; shift 2 ;;
     --collect) collect=$2; shift 2 ;;
     --iterations) iterations=$2; shift 2 ;;
@@ -40,7 +43,12 @@ while [ $# -gt 0 ]; do
     *) echo "up.sh: unknown flag $1 (see --help)" >&2; exit 2 ;;
   esac
 done
-[ -n "$run" ] || run="$scenario-$policy-$collect-$(date +%Y%m%d-%H%M%S)"
+case "$backend" in
+  highway) world=$scenario profile=car vehicle=car ;;
+  truck-sim) world=truck-$truck_scenario profile=truck vehicle=truck ;;
+  *) echo "up.sh: --backend must be highway or truck-sim (a real truck joins with lfi actor --backend truck; see README)" >&2; exit 2 ;;
+esac
+[ -n "$run" ] || run="$world-$policy-$collect-$(date +%Y%m%d-%H%M%S)"
 
 deploy/setup.sh
 unset SDL_VIDEODRIVER
@@ -89,10 +97,10 @@ sys.exit(1)
 PY
   start learner "$lfi" learner --run "$run" --connect "$endpoint" --schedule "$schedule" --policy "$policy" \
     --collect "$collect" --iterations "$iterations" --minutes-per-iteration "$minutes" --bc-minutes "$bc_minutes" \
-    --bc-steps "$bc_steps" --train-steps "$train_steps" --scenario "$scenario" --seed "$seed" --min-actors "$actors" \
-    --runs-dir "$runs_dir"
+    --bc-steps "$bc_steps" --train-steps "$train_steps" --scenario "$scenario" --backend "$backend" --seed "$seed" \
+    --min-actors "$actors" --runs-dir "$runs_dir"
   learner_pid=${pids[-1]}
-  start overseer "$lfi" overseer --run "$run" --connect "$endpoint" --delay "$delay" --seed "$seed"
+  start overseer "$lfi" overseer --run "$run" --connect "$endpoint" --profile "$profile" --delay "$delay" --seed "$seed"
   start monitor "$lfi" monitor --run "$run" --connect "$endpoint" --runs-dir "$runs_dir" --viewer "$viewer"
 else
   endpoint=$connect
@@ -100,8 +108,8 @@ else
 fi
 
 for i in $(seq 0 $((actors - 1))); do
-  start "actor-$i" "$lfi" actor --run "$run" --id "car-$i" --seed $((seed + i)) --scenario "$scenario" \
-    --policy "$policy" --connect "$endpoint" --runs-dir "$runs_dir"
+  start "actor-$i" "$lfi" actor --run "$run" --id "$vehicle-$i" --seed $((seed + i)) --backend "$backend" \
+    --scenario "$scenario" --truck-scenario "$truck_scenario" --policy "$policy" --connect "$endpoint" --runs-dir "$runs_dir"
 done
 
 if [ -n "$learner_pid" ]; then
