@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 
 actors=2 backend=highway scenario=highway truck_scenario=mixed policy=subgoal collect=lbb iterations=4 minutes=1.5 bc_minutes=3
 bc_steps=400 train_steps=250 schedule=sync delay=0.5 run="" runs_dir=runs port=7447 seed=0 connect="" viewer=none
-usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,/^set -euo/{/^#/p}' "$0" | sed 's/^# \{0,1\}//'; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --actors) actors=$2; shift 2 ;;
