@@ -1,0 +1,151 @@
+"""The truck as an actor, as separate processes over a real Zenoh router on loopback.
+
+- The real-truck backend (`lfi actor --backend truck`) drives a pseudo-terminal that
+  plays its servo controller (the Arduino line protocol) and a replay camera: once the
+  overseer is killed, the brake line must reach the "controller" within the watchdog
+  time.
+- A pybullet truck actor joins a truck run (its learner has the four command branches;
+  a highway run shares the router), drives a sync iteration under the simulated
+  overseer, its segments reach the learner and it picks up new weights; then a second,
+  real-time truck actor joins the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import select
+import signal
+import threading
+import time
+import tty
+
+import numpy as np
+
+from cluster_helpers import Cluster
+from services.learner.dataset import SegmentStore
+
+WATCHDOG_S = 0.4
+CRUISE, BRAKE, CENTRE = 1560, 1500, 1500
+
+TRUCK_TOML = """\
+control_hz = 5.0
+watchdog_s = {watchdog}
+episode_seconds = 120.0
+
+[serial]
+port = "{port}"
+protocol = "arduino"
+
+[steering]
+channel = 0
+centre_us = {centre}.0
+min_us = 1100.0
+max_us = 1900.0
+direction = 1
+
+[throttle]
+channel = 1
+neutral_us = 1500.0
+min_us = 1300.0
+max_us = 1700.0
+cruise_us = {cruise}.0
+brake_us = {brake}.0
+
+[motion]
+cruise_speed = 1.0
+wheelbase = 0.32
+max_steering = 0.4
+lane_width = 1.0
+
+[[cameras]]
+kind = "replay"
+path = "frames.npy"
+"""
+
+
+class PtyController:
+    """The servo controller's end of a pseudo-terminal: every line the truck writes, with its arrival time."""
+
+    def __init__(self):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.port = os.ttyname(self.slave)
+        self.lines: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self):
+        buf = b""
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.master], [], [], 0.02)
+            if not ready:
+                continue
+            try:
+                buf += os.read(self.master, 4096)
+            except OSError:
+                return
+            now = time.monotonic()
+            *complete, buf = buf.split(b"\n")
+            self.lines.extend((now, line.decode("ascii", "replace")) for line in complete)
+
+    def throttle_after(self, t: float) -> list[tuple[float, int, int]]:
+        out = []
+        for at, line in list(self.lines):
+            m = re.fullmatch(r"S(\d+) T(\d+)", line)
+            if m and at >= t:
+                out.append((at, int(m.group(1)), int(m.group(2))))
+        return out
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+def truck_learner_args(backend: str, iterations: int, minutes: float, bc_minutes: float, *extra: str) -> list[str]:
+    return [
+        "--backend", backend, "--policy", "subgoal", "--collect", "lbb", "--k", "3", "--seed", "3",
+        "--iterations", str(iterations), "--minutes-per-iteration", str(minutes), "--bc-minutes", str(bc_minutes),
+        "--bc-steps", "4", "--train-steps", "3", "--batch-size", "8", "--threads", "1", *extra,
+    ]  # fmt: skip
+
+
+def test_the_real_truck_backend_brakes_within_its_watchdog_time_when_the_overseer_dies(tmp_path):
+    controller = PtyController()
+    try:
+        np.save(tmp_path / "frames.npy", np.random.default_rng(0).integers(0, 256, (6, 48, 64, 3), dtype=np.uint8))
+        settings = tmp_path / "truck.toml"
+        settings.write_text(TRUCK_TOML.format(watchdog=WATCHDOG_S, port=controller.port, centre=CENTRE, cruise=CRUISE, brake=BRAKE))
+        with Cluster(tmp_path, "hw") as c:
+            c.start("learner", "learner", *truck_learner_args("truck", 2, 0.5, 1.0))
+            c.start("overseer", "overseer", "--profile", "truck")
+            c.start("truck", "actor", "--id", "truck-0", "--backend", "truck", "--settings", str(settings), "--policy", "subgoal")
+            c.wait_for_log("truck", r"iteration 0: demonstrate for", 60)
+            # the expert demonstrates: the truck cruises
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and sum(t == CRUISE for _, _, t in controller.throttle_after(0)) < 5:
+                time.sleep(0.05)
+            assert sum(t == CRUISE for _, _, t in controller.throttle_after(0)) >= 5, controller.lines[-10:]
+            killed_at = time.monotonic()
+            c.kill("overseer", signal.SIGKILL)
+            deadline = killed_at + 5
+            while time.monotonic() < deadline and not [x for x in controller.throttle_after(killed_at) if x[2] == BRAKE]:
+                time.sleep(0.01)
+            after = controller.throttle_after(killed_at)
+            braked = [at for at, steer, throttle in after if throttle == BRAKE and steer == CENTRE]
+            assert braked, after
+            latency = braked[0] - killed_at
+            # The last verdict came at most one control step (0.2 s) before the kill, so the
+            # brake is due within the watchdog time of the kill, plus scheduling slack.
+            assert latency <= WATCHDOG_S + 0.15, latency
+            time.sleep(1.0)
+            # and it stays braked: nothing but brake lines since
+            assert all(t == BRAKE for _, _, t in controller.throttle_after(braked[0])), controller.throttle_after(braked[0])
+            assert "no verdict" in c.log("truck") or "watchdog" in c.log("truck")
+    finally:
+        controller.close()
+    print(f"brake {1e3 * latency:.0f} ms after the overseer was killed (watchdog {1e3 * WATCHDOG_S:.0f} ms)")
