@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Annotated
 
@@ -11,7 +12,9 @@ from common import bus
 
 
 def rollout_command(
-    scenario: Annotated[str, typer.Option(help="highway or racetrack.")] = "racetrack",
+    scenario: Annotated[str, typer.Option(help="highway backend: highway or racetrack.")] = "racetrack",
+    backend: Annotated[str, typer.Option(help="highway (highway-env) or truck-sim (the pybullet truck among pedestrians; the truck overseer profile).")] = "highway",
+    truck_scenario: Annotated[str, typer.Option(help="truck-sim: mixed, or one of path, pedestrian, confront, cross.")] = "mixed",
     policy: Annotated[str, typer.Option(help="Scripted poor driver: zero (no steering, no braking) or random (wandering steering).")] = "zero",
     minutes: Annotated[float, typer.Option(help="Simulated minutes to drive per delay.")] = 3.0,
     delay: Annotated[list[float], typer.Option(help="Overseer reaction delay, s; repeat for a sweep.")] = [0.0, 0.5, 1.5],  # noqa: B006
@@ -31,26 +34,30 @@ def rollout_command(
     from services.actor.backtracker import BacktrackSettings
     from services.actor.highway import WorldSettings
     from services.actor.rollout import RolloutSettings, rollout
-    from services.overseer.overseer import DelaySettings, OverseerSettings
+    from services.overseer.overseer import DelaySettings, overseer_profile
 
     log = logging.getLogger("lfi.rollout")
     rows = []
     for d in delay:
+        base = overseer_profile("car" if backend == "highway" else "truck")
         settings = RolloutSettings(
             world=WorldSettings(scenario=scenario, seed=seed, traffic=traffic),
-            overseer=OverseerSettings(delay=DelaySettings(seconds=d, jitter=jitter), seed=seed),
+            backend=backend,
+            truck_scenario=truck_scenario,
+            overseer=dataclasses.replace(base, delay=DelaySettings(seconds=d, jitter=jitter), seed=seed),
             backtrack=BacktrackSettings(m=m, k=k),
             policy=policy,
             minutes=minutes,
         )
-        log.info("driving %.1f simulated minutes of %s on %s with a %.2f s reaction delay", minutes, policy, scenario, d)
+        world = scenario if backend == "highway" else f"the truck ({truck_scenario})"
+        log.info("driving %.1f simulated minutes of %s on %s with a %.2f s reaction delay", minutes, policy, world, d)
         result = rollout(settings).to_dict()
         result["delay_s"] = d
         rows.append(result)
         if as_json:
             typer.echo(json.dumps(result))
     if not as_json:
-        typer.echo(format_rollout_table(rows, scenario, policy))
+        typer.echo(format_rollout_table(rows, scenario if backend == "highway" else f"truck-sim {truck_scenario}", policy))
 
 
 def format_rollout_table(rows: list[dict], scenario: str, policy: str) -> str:

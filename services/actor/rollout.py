@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from common.metrics import RolloutMetrics
 from services.actor.actor import Actor, LocalOverseerLink
 from services.actor.backtracker import MODES, BacktrackSettings, Backtracker
-from services.actor.highway import WorldSettings, highway_vehicle
+from services.actor.backends import BackendSettings, make_vehicle
+from services.actor.highway import WorldSettings
 from services.actor.policies import scripted_policy
 from services.overseer.overseer import Overseer, OverseerSettings
 
@@ -22,6 +23,11 @@ from services.overseer.overseer import Overseer, OverseerSettings
 @dataclass
 class RolloutSettings:
     world: WorldSettings = field(default_factory=WorldSettings)
+    """The highway-env world (backend `highway`); its seed seeds every backend's first episode."""
+    backend: str = "highway"
+    """highway or truck-sim."""
+    truck_scenario: str = "mixed"
+    """truck-sim: mixed or one command's scenario."""
     overseer: OverseerSettings = field(default_factory=OverseerSettings)
     backtrack: BacktrackSettings = field(default_factory=BacktrackSettings)
     policy: str = "zero"
@@ -33,8 +39,8 @@ class RolloutSettings:
 def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
     """Drive `settings.minutes` of simulated time; the metrics include frames kept per mode."""
     world = settings.world
-    overseer_settings = dataclasses.replace(settings.overseer, policy_hz=world.policy_hz)
-    vehicle = highway_vehicle(world)
+    vehicle = make_vehicle(BackendSettings(backend=settings.backend, world=world, truck_scenario=settings.truck_scenario), seed=world.seed)
+    overseer_settings = dataclasses.replace(settings.overseer, policy_hz=vehicle.control_hz)
     kept = {mode: 0 for mode in MODES}
 
     def counter(mode):
