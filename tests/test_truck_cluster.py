@@ -149,3 +149,40 @@ def test_the_real_truck_backend_brakes_within_its_watchdog_time_when_the_oversee
     finally:
         controller.close()
     print(f"brake {1e3 * latency:.0f} ms after the overseer was killed (watchdog {1e3 * WATCHDOG_S:.0f} ms)")
+
+
+def test_a_pybullet_truck_joins_a_truck_run_beside_a_highway_run_and_a_realtime_truck_follows(tmp_path):
+    with Cluster(tmp_path, "trk") as c:
+        # A highway run on the same router: its own run name, learner, overseer and car.
+        hw = ["--run", "hw"]
+        c.start("hw-learner", "learner", *hw, "--scenario", "racetrack", *truck_learner_args("highway", 2, 0.2, 0.2)[2:])
+        c.start("hw-overseer", "overseer", *hw)
+        c.start("hw-car", "actor", *hw, "--id", "car-0", "--scenario", "racetrack", "--policy", "subgoal")
+        # The truck run: four command branches, the truck overseer profile.
+        c.start("learner", "learner", *truck_learner_args("truck-sim", 4, 0.3, 0.3))
+        c.start("overseer", "overseer", "--profile", "truck")
+        c.start("truck-0", "actor", "--id", "truck-0", "--seed", "11", "--backend", "truck-sim", "--policy", "subgoal")
+        c.wait_for_log("learner", r"iteration 1: [\d.]+ m without intervention \(1 actors\)", 240)
+        assert re.search(r"now driving version [12]\b", c.log("truck-0")), c.log("truck-0")[-2000:]
+        # The stand-in for the hardware: the same simulator on the wall clock, never waiting for the network.
+        c.start("truck-rt", "actor", "--id", "truck-rt", "--seed", "12", "--backend", "truck-sim", "--realtime", "--policy", "subgoal")
+        assert c.wait("learner", 300) == 0, c.log("learner")[-3000:]
+        assert c.wait("hw-learner", 120) == 0, c.log("hw-learner")[-3000:]
+        rt_log = c.log("truck-rt")
+    assert "drives truck-sim (real time, 4 commands" in rt_log
+    assert re.search(r"now driving version \d+", rt_log), rt_log[-2000:]
+    lines = [json.loads(x) for x in (c.runs_dir / "trk" / "metrics.jsonl").read_text().splitlines()]
+    assert [line["iteration"] for line in lines] == [0, 1, 2, 3]
+    assert lines[1]["actors"] == 1 and lines[-1]["actors"] == 2, [line["actors"] for line in lines]
+    with SegmentStore(c.runs_dir / "trk" / "dataset") as store:
+        segs = list(store.segments())
+    by_actor = {a: [s for s in segs if s.actor_id == a] for a in ("truck-0", "truck-rt")}
+    assert by_actor["truck-0"] and by_actor["truck-rt"], {a: len(v) for a, v in by_actor.items()}
+    assert all(s.mode == "lbb" for s in by_actor["truck-rt"])  # it joined after the demonstrations
+    commands = {int(cmd) for s in segs for cmd in s.command}
+    assert commands <= {0, 1, 2, 3} and len(commands) >= 2  # mixed scenarios: several of the four commands
+    assert max(int(v) for s in by_actor["truck-rt"] for v in s.policy_version) >= 2
+    with SegmentStore(c.runs_dir / "hw" / "dataset") as store:
+        assert {s.actor_id for s in store.segments()} == {"car-0"}  # the two runs never mix
+    config = json.loads((c.runs_dir / "trk" / "config.json").read_text())
+    assert config["backend"] == "truck-sim" and config["learner"]["model"]["n_commands"] == 4
