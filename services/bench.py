@@ -312,12 +312,17 @@ def bench_command(
     parts = set(only or ("env", "stack", "weights", "ingest", "scaling", "monitor"))
     results: dict = {}
     if "env" in parts:
-        typer.echo("(0) DrivingEnv steps/s, expert driving, 84x84x4 frames rendered")
-        typer.echo("scenario | steps/s")
+        typer.echo("(0) simulators alone: steps/s, expert driving, 84x84x4 frames rendered")
+        typer.echo("world | steps/s")
         for scenario in ("highway", "racetrack"):
             rate = env_steps_per_s(scenario)
             results[f"env/{scenario}"] = rate
             typer.echo(f"{scenario} | {rate:.1f}")
+        from services.actor.truck_sim import measure_steps_per_second
+
+        truck = measure_steps_per_second(steps=600)
+        results["env/truck-sim"] = truck
+        typer.echo(f"truck-sim (pybullet, TinyRenderer {truck['render_ms']:.1f} ms/frame) | {truck['steps_per_second']:.1f}")
         typer.echo("")
     if "stack" in parts:
         typer.echo("(1) actor steps/s: full stack vs one process; (3) verdict round trip")
