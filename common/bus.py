@@ -133,7 +133,11 @@ def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session
     subscribers, which would otherwise keep the interpreter from exiting.
     """
     conf = options if isinstance(options, zenoh.Config) else zenoh_config(options)
-    session = zenoh.open(conf)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as e:
+        endpoints = ", ".join(options.connect) if isinstance(options, ZenohOptions) and options.connect else "the configured endpoints"
+        raise SystemExit(f"error: cannot reach a Zenoh router at {endpoints} (is `lfi router` running?): {str(e).split(' at ')[0]}") from None
     try:
         yield session
     finally:

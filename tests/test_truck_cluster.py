@@ -186,3 +186,15 @@ def test_a_pybullet_truck_joins_a_truck_run_beside_a_highway_run_and_a_realtime_
         assert {s.actor_id for s in store.segments()} == {"car-0"}  # the two runs never mix
     config = json.loads((c.runs_dir / "trk" / "config.json").read_text())
     assert config["backend"] == "truck-sim" and config["learner"]["model"]["n_commands"] == 4
+
+
+def test_a_truck_whose_controller_is_missing_says_so_and_exits(tmp_path):
+    np.save(tmp_path / "frames.npy", np.zeros((2, 48, 64, 3), dtype=np.uint8))
+    settings = tmp_path / "truck.toml"
+    settings.write_text(TRUCK_TOML.format(watchdog=WATCHDOG_S, port=str(tmp_path / "no-such-tty"), centre=CENTRE, cruise=CRUISE, brake=BRAKE))
+    with Cluster(tmp_path, "hw-missing") as c:
+        c.start("learner", "learner", *truck_learner_args("truck", 1, 0.1, 0.1))
+        c.start("truck", "actor", "--id", "truck-0", "--backend", "truck", "--settings", str(settings))
+        assert c.wait("truck", 60) == 1
+        assert re.search(r"cannot drive truck: .*no-such-tty", c.log("truck")), c.log("truck")[-2000:]
+        assert "Traceback" not in c.log("truck")

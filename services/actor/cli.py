@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from typing import Annotated
 
 import typer
@@ -104,7 +105,7 @@ def actor_command(
     from common.process import stop_on_signals
 
     setup_logging("actor", actor_id)
-    from services.actor.backends import BackendSettings
+    from services.actor.backends import BackendSettings, backend_info
     from services.actor.highway import WorldSettings
     from services.actor.service import ActorService, ActorServiceSettings
 
@@ -114,14 +115,26 @@ def actor_command(
             backend=backend, world=WorldSettings(scenario=scenario, traffic=traffic), truck_scenario=truck_scenario,
             truck_settings=settings_file, realtime=realtime or backend == "truck",
         )
+        backend_info(vehicle)  # a truck's settings file is read and checked here, before joining the bus
     except ValueError as e:
-        raise typer.BadParameter(str(e)) from e
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from e
     settings = ActorServiceSettings(
         run=run, actor_id=actor_id, seed=seed, policy=policy, vehicle=vehicle,
         spool_dir=f"{runs_dir}/{run}/spool/{actor_id}",
     )
+    from services.actor.truck_io import CameraError
+
+    log = logging.getLogger("lfi.actor")
     with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:
-        ActorService(session, settings).run(stop)
+        try:
+            ActorService(session, settings).run(stop)
+        except ValueError as e:  # settings that do not hold (a truck settings file, a scenario name)
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from e
+        except (OSError, CameraError) as e:  # the vehicle's hardware: a serial port or a camera that does not open
+            log.error("cannot drive %s: %s", backend, e)
+            raise typer.Exit(1) from e
 
 
 def estop_command(
