@@ -125,6 +125,10 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+class BusUnreachable(ConnectionError):
+    """No session could be opened: the router (or the peers) named are not there."""
+
+
 @contextlib.contextmanager
 def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session]:
     """A Zenoh session, closed on leaving the block however it is left.
@@ -137,7 +141,7 @@ def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session
         session = zenoh.open(conf)
     except zenoh.ZError as e:
         endpoints = ", ".join(options.connect) if isinstance(options, ZenohOptions) and options.connect else "the configured endpoints"
-        raise SystemExit(f"error: cannot reach a Zenoh router at {endpoints} (is `lfi router` running?): {str(e).split(' at ')[0]}") from None
+        raise BusUnreachable(f"cannot reach a Zenoh router at {endpoints} (is `lfi router` running?): {str(e).split(' at ')[0].strip()}") from e
     try:
         yield session
     finally:

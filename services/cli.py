@@ -33,5 +33,16 @@ def main() -> None:
     """Safe robot learning from delayed interventions. Start with `lfi rollout --help` or `deploy/up.sh`."""
 
 
+def run() -> None:
+    """The `lfi` entry point: the app, with an unreachable router said in one line, not a traceback."""
+    from common.bus import BusUnreachable
+
+    try:
+        app()
+    except BusUnreachable as e:
+        typer.echo(f"error: {e}", err=True)
+        raise SystemExit(1) from None
+
+
 if __name__ == "__main__":
-    app()
+    run()

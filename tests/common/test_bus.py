@@ -16,7 +16,7 @@ import zenoh
 from typer.testing import CliRunner
 
 from common import bus, keys
-from common.bus import AliveEvent, ZenohOptions, declare_alive, open_session, put_reliable, watch_alive, zenoh_config, zenoh_options
+from common.bus import AliveEvent, BusUnreachable, ZenohOptions, declare_alive, open_session, put_reliable, watch_alive, zenoh_config, zenoh_options
 from services.router import DEFAULT_CONFIG, router_command
 from zenoh_helpers import RouterThread, free_port, wait_until
 
@@ -166,7 +166,7 @@ def test_router_command_help_lists_its_options():
 
 
 def test_a_client_with_no_router_fails_to_open():
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(BusUnreachable, match="cannot reach a Zenoh router at tcp/127.0.0.1"):
         with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{free_port()}"], gossip=False)):
             pass
 
