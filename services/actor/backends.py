@@ -38,7 +38,8 @@ class BackendSettings:
     world: WorldSettings = field(default_factory=WorldSettings)
     """highway: the world's settings (scenario, traffic, ...)."""
     truck_scenario: str = "mixed"
-    """truck-sim: `mixed` (each episode draws one of the four command scenarios) or one command's name."""
+    """truck-sim: `mixed` (each episode draws one of the four command scenarios) or one command's name;
+    truck: the command c_t the truck is given (the scenario set up around it; `mixed` means path)."""
     truck_settings: str | None = None
     """truck: path of the truck's TOML settings (ports, calibration, cameras)."""
     realtime: bool = False
@@ -94,4 +95,7 @@ def make_vehicle(settings: BackendSettings, seed: int):
 
     # The truck's episode ids come from its clock (or the settings' first_episode), not
     # from the seed: a restarted truck must never reuse one.
-    return TruckVehicle(load_truck_settings(settings.truck_settings))
+    truck = TruckVehicle(load_truck_settings(settings.truck_settings))
+    if settings.truck_scenario != "mixed":
+        truck.command = settings.truck_scenario  # the scenario the operator has set up around it
+    return truck

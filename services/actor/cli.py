@@ -90,7 +90,7 @@ def actor_command(
     backend: Annotated[str, typer.Option(help="What this actor drives: highway (highway-env), truck-sim (the pybullet truck) or truck (the real one).")] = "highway",
     scenario: Annotated[str, typer.Option(help="highway backend: highway or racetrack.")] = "highway",
     traffic: Annotated[int | None, typer.Option(help="highway backend: other vehicles (default: highway 20, racetrack 0).")] = None,
-    truck_scenario: Annotated[str, typer.Option(help="truck-sim: mixed (each episode one of the four commands) or path, pedestrian, confront, cross.")] = "mixed",
+    truck_scenario: Annotated[str, typer.Option(help="truck-sim: mixed (each episode one of the four commands) or path, pedestrian, confront, cross; truck: the command it is given (mixed = path).")] = "mixed",
     settings_file: Annotated[str | None, typer.Option("--settings", help="truck: the truck's TOML settings (ports, calibration, cameras; see deploy/truck.example.toml).")] = None,
     realtime: Annotated[bool, typer.Option(help="Drive on the wall clock at a fixed control rate, never waiting for the network (always on for the real truck).")] = False,
     policy: Annotated[str, typer.Option(help="Policy kind of the run's weights: branched or subgoal.")] = "subgoal",
