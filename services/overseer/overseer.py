@@ -85,9 +85,16 @@ def overseer_profile(name: str) -> OverseerSettings:
     if name == "car":
         return OverseerSettings()
     if name == "truck":
+        # Sized on the pybullet truck (services/actor/truck_sim.py) at 1.75 m/s under a
+        # 0.5 s delay (0.6 s from the first dangerous step to the takeover): the path's
+        # half-width is crossed in about a second, so departures are looked for 1.5 s
+        # ahead; a person ahead may stop, and 0.6 s of reaction plus braking take ~1.4 m,
+        # so the overseer keeps control while the truck is within 1.5 m or 2.5 s of one.
+        # The expert brakes before either (3 s, 1.7 m standstill gap), so it alone is
+        # rarely judged in danger.
         return OverseerSettings(
-            danger=DangerSettings(ttc_s=1.5, min_gap_m=0.5, side_margin_m=0.2),
-            expert=ExpertSettings(brake_ttc_s=2.0, brake_headway_s=0.8, brake_gap_m=0.6),
+            danger=DangerSettings(horizon_s=1.5, ttc_s=2.5, min_gap_m=1.5, side_margin_m=0.2),
+            expert=ExpertSettings(brake_ttc_s=3.0, brake_headway_s=0.8, brake_gap_m=1.7),
             handback_clearance_m=0.6,
         )
     raise ValueError(f"unknown overseer profile {name!r}; choose one of {OVERSEER_PROFILES}")
