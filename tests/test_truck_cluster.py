@@ -198,3 +198,41 @@ def test_a_truck_whose_controller_is_missing_says_so_and_exits(tmp_path):
         assert c.wait("truck", 60) == 1
         assert re.search(r"cannot drive truck: .*no-such-tty", c.log("truck")), c.log("truck")[-2000:]
         assert "Traceback" not in c.log("truck")
+
+
+def test_lfi_estop_brakes_the_truck_at_once_and_ends_its_actor(tmp_path):
+    import subprocess
+
+    from cluster_helpers import LFI
+
+    controller = PtyController()
+    try:
+        np.save(tmp_path / "frames.npy", np.zeros((2, 48, 64, 3), dtype=np.uint8))
+        settings = tmp_path / "truck.toml"
+        settings.write_text(TRUCK_TOML.format(watchdog=WATCHDOG_S, port=controller.port, centre=CENTRE, cruise=CRUISE, brake=BRAKE))
+        with Cluster(tmp_path, "hw-estop") as c:
+            c.start("learner", "learner", *truck_learner_args("truck", 2, 0.5, 1.0))
+            c.start("overseer", "overseer", "--profile", "truck")
+            c.start("truck", "actor", "--id", "truck-0", "--backend", "truck", "--settings", str(settings))
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and sum(t == CRUISE for _, _, t in controller.throttle_after(0)) < 5:
+                time.sleep(0.05)
+            assert sum(t == CRUISE for _, _, t in controller.throttle_after(0)) >= 5, c.log("truck")[-2000:]
+            sent = subprocess.run(
+                [*LFI, "estop", "truck-0", "--run", "hw-estop", "--reason", "test", "--connect", c.endpoint],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            done_at = time.monotonic()
+            assert sent.returncode == 0 and "e-stop sent to truck-0" in sent.stdout, sent.stderr
+            assert c.wait("truck", 30) == 0
+            # the overseer still answers, so only the e-stop can have braked it, and it brakes
+            # before the command has even finished (the put is sent before the session closes)
+            lines = controller.throttle_after(0)
+            last_cruise = max(at for at, _, t in lines if t == CRUISE)
+            after = [(at, steer, t) for at, steer, t in lines if at > last_cruise]
+            assert after and all((steer, t) == (CENTRE, BRAKE) for _, steer, t in after), after
+            assert after[0][0] <= done_at + 0.05, (after[0][0] - done_at)
+            log = c.log("truck")
+            assert "E-STOP latched: test" in log and "E-STOP (test)" in log
+    finally:
+        controller.close()
