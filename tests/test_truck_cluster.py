@@ -24,6 +24,8 @@ import tty
 import numpy as np
 
 from cluster_helpers import Cluster
+from common import keys
+from common.bus import open_session, put_reliable
 from services.learner.dataset import SegmentStore
 
 WATCHDOG_S = 0.4
@@ -200,7 +202,7 @@ def test_a_truck_whose_controller_is_missing_says_so_and_exits(tmp_path):
         assert "Traceback" not in c.log("truck")
 
 
-def test_lfi_estop_brakes_the_truck_at_once_and_ends_its_actor(tmp_path):
+def test_refused_weights_brake_the_truck_briefly_and_lfi_estop_stops_it_for_good(tmp_path):
     import subprocess
 
     from cluster_helpers import LFI
@@ -211,13 +213,23 @@ def test_lfi_estop_brakes_the_truck_at_once_and_ends_its_actor(tmp_path):
         settings = tmp_path / "truck.toml"
         settings.write_text(TRUCK_TOML.format(watchdog=WATCHDOG_S, port=controller.port, centre=CENTRE, cruise=CRUISE, brake=BRAKE))
         with Cluster(tmp_path, "hw-estop") as c:
-            c.start("learner", "learner", *truck_learner_args("truck", 2, 0.5, 1.0))
+            c.start("learner", "learner", *truck_learner_args("truck", 2, 0.15, 0.1))
             c.start("overseer", "overseer", "--profile", "truck")
             c.start("truck", "actor", "--id", "truck-0", "--backend", "truck", "--settings", str(settings))
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and sum(t == CRUISE for _, _, t in controller.throttle_after(0)) < 5:
+            # Weights that fail validation while the policy drives: the watchdog brakes
+            # (until the next verdict) and the truck drives on with the version it has.
+            c.wait_for_log("truck", r"iteration 1: drive for", 90)
+            time.sleep(1.0)
+            with open_session(c.router.client_options()) as s:
+                put_at = time.monotonic()
+                put_reliable(s, keys.learner_weights("hw-estop"), b"\x93garbage")
+            c.wait_for_log("truck", r"watchdog tripped: weights refused", 10)
+            assert [at for at, steer, t in controller.throttle_after(put_at) if (steer, t) == (CENTRE, BRAKE) and at < put_at + 0.5]
+            assert "refused weights" in c.log("truck") and "driving on with version 1" in c.log("truck")
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and sum(t == CRUISE for _, _, t in controller.throttle_after(put_at + 0.5)) < 5:
                 time.sleep(0.05)
-            assert sum(t == CRUISE for _, _, t in controller.throttle_after(0)) >= 5, c.log("truck")[-2000:]
+            assert sum(t == CRUISE for _, _, t in controller.throttle_after(put_at + 0.5)) >= 5, c.log("truck")[-2000:]
             sent = subprocess.run(
                 [*LFI, "estop", "truck-0", "--run", "hw-estop", "--reason", "test", "--connect", c.endpoint],
                 capture_output=True, text=True, timeout=60,
