@@ -57,6 +57,10 @@ def overseer_command(
     ttc: Annotated[float | None, typer.Option(help="Danger: time-to-collision below this many seconds (default: the profile's).", rich_help_panel=SIM)] = None,
     hold: Annotated[float | None, typer.Option(help="The expert keeps control until safe this long, s (default: the profile's).", rich_help_panel=SIM)] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the delay draws (default: the profile's).", rich_help_panel=SIM)] = None,
+    skip_actor: Annotated[
+        list[str] | None,
+        typer.Option(help="Leave this actor to another overseer, e.g. a person (repeatable): its states get no verdict from here.", rich_help_panel=SIM),
+    ] = None,
     human: Annotated[bool, typer.Option("--human", help="A person oversees: hold the deadman to take over, release to hand back.", rich_help_panel=HUMAN)] = False,
     device: Annotated[
         str | None,
@@ -91,7 +95,10 @@ def overseer_command(
     zenoh_config: bus.ZenohConfigOption = None,
 ):
     """Watch the run's actors and take over when one is about to leave its lane or crash: the simulated expert, late by a reaction delay, or a person (--human)."""
-    sim_flags = {"--profile": profile, "--delay": delay, "--jitter": jitter, "--horizon": horizon, "--ttc": ttc, "--hold": hold, "--seed": seed}
+    sim_flags = {
+        "--profile": profile, "--delay": delay, "--jitter": jitter, "--horizon": horizon, "--ttc": ttc, "--hold": hold, "--seed": seed,
+        "--skip-actor": skip_actor,
+    }  # fmt: skip
     pad = {"steer_axis": steer_axis, "deadman_button": deadman_button, "brake_button": brake_button, "dead_zone": dead_zone}
     human_flags = {"--device": device, "--actor": actor, **{"--" + k.replace("_", "-"): v for k, v in pad.items()}}
     # A flag of the other kind of overseer would be silently meaningless: say so instead.
@@ -106,10 +113,10 @@ def overseer_command(
             settings = simulated_settings(profile, delay, jitter, horizon, ttc, hold, seed)
         except ValueError as e:
             raise typer.BadParameter(str(e)) from e
-        _run_simulated(run, overseer_id, settings, bus.zenoh_options(connect, listen, mode, zenoh_config))
+        _run_simulated(run, overseer_id, settings, bus.zenoh_options(connect, listen, mode, zenoh_config), frozenset(skip_actor or ()))
 
 
-def _run_simulated(run: str, overseer_id: str, settings: OverseerSettings, options: bus.ZenohOptions) -> None:
+def _run_simulated(run: str, overseer_id: str, settings: OverseerSettings, options: bus.ZenohOptions, skip: frozenset[str] = frozenset()) -> None:
     from common.logs import setup_logging
     from common.process import stop_on_signals
 
@@ -118,7 +125,7 @@ def _run_simulated(run: str, overseer_id: str, settings: OverseerSettings, optio
 
     stop = stop_on_signals()
     with bus.open_session(options) as session:
-        OverseerService(session, run, settings, overseer_id).run(stop)
+        OverseerService(session, run, settings, overseer_id, skip=skip).run(stop)
 
 
 def _run_human(run: str, overseer_id: str, device_spec: str, actor: str | None, pace: bool, pad: dict, options: bus.ZenohOptions) -> None:

@@ -60,12 +60,15 @@ class OverseerService:
         settings: OverseerSettings | None = None,
         overseer_id: str = "sim",
         overseer: Overseer | HumanOverseer | None = None,
+        skip: frozenset[str] | set[str] = frozenset(),
     ):
+        """``skip``: actors this overseer leaves to another (a person watching them): their states get no verdict from here."""
         if settings is not None and overseer is not None:
             raise ValueError("give the simulated overseer's settings or an overseer, not both")
         self.session, self.run_name, self.overseer_id = session, run, keys.validate_name(overseer_id, "overseer id")
         self.overseer = overseer if overseer is not None else Overseer(settings or OverseerSettings())
         self.human = isinstance(self.overseer, HumanOverseer)
+        self.skip = frozenset(keys.validate_name(a, "actor id") for a in skip)
         self.counters = OverseerCounters()
         self._inbox: queue.Queue = queue.Queue()
         self._token = declare_alive(session, run, "overseer", overseer_id)
@@ -106,7 +109,7 @@ class OverseerService:
             state = decode_state(sample.payload.to_bytes())
             if state.actor_id != actor_id:
                 raise CodecError(f"state of {state.actor_id!r} published on the key of {actor_id!r}")
-            if self.human and not self.overseer.watches(actor_id):
+            if actor_id in self.skip or (self.human and not self.overseer.watches(actor_id)):
                 return  # another overseer's vehicle: no verdict, so that one's is the only answer
             verdict = self.overseer.judge(actor_id, state.episode, state.features, demonstrate=bool(state.extra.get("demonstrate")))
         except (CodecError, ValueError) as e:

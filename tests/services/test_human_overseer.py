@@ -412,3 +412,29 @@ def test_help_imports_neither_pygame_nor_numpy():
     out = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, capture_output=True, text=True, timeout=30, check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("False False")
+
+
+def test_the_simulated_overseer_leaves_skipped_actors_to_the_person(router):
+    with open_session(router.client_options()) as service_session, open_session(router.client_options()) as client:
+        service = OverseerService(service_session, RUN, overseer_profile("car"), "sim", skip={"car-0"})
+        got: queue.Queue = queue.Queue()
+        sub = client.declare_subscriber(f"lfi/{RUN}/overseer/*/command", lambda s: got.put(decode_verdict(s.payload.to_bytes())[0]))
+        stop = threading.Event()
+        thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            states = client.declare_publisher(keys.actor_state(RUN, "car-1"))
+            commands = service_session.declare_publisher(keys.overseer_command(RUN, "car-1"))
+            assert wait_until(lambda: states.matching_status.matching and commands.matching_status.matching, timeout=5)
+            states.undeclare()
+            commands.undeclare()
+            for step in range(5):
+                put_reliable(client, keys.actor_state(RUN, "car-0"), encode_state("car-0", 1, at(step), policy_version=0, driver=0))
+                put_reliable(client, keys.actor_state(RUN, "car-1"), encode_state("car-1", 1, at(step), policy_version=0, driver=0))
+                assert got.get(timeout=5) == "car-1"  # car-0's state went first: its verdict would have come first
+            assert got.empty() and service.counters.verdicts == 5
+        finally:
+            stop.set()
+            thread.join(5)
+            sub.undeclare()
+    assert not thread.is_alive()
