@@ -166,8 +166,16 @@ def test_a_pybullet_truck_joins_a_truck_run_beside_a_highway_run_and_a_realtime_
         c.start("truck-0", "actor", "--id", "truck-0", "--seed", "11", "--backend", "truck-sim", "--policy", "subgoal")
         c.wait_for_log("learner", r"iteration 1: [\d.]+ m without intervention \(1 actors\)", 240)
         assert re.search(r"now driving version [12]\b", c.log("truck-0")), c.log("truck-0")[-2000:]
-        # The stand-in for the hardware: the same simulator on the wall clock, never waiting for the network.
-        c.start("truck-rt", "actor", "--id", "truck-rt", "--seed", "12", "--backend", "truck-sim", "--realtime", "--policy", "subgoal")
+        # The stand-in for the hardware: the same simulator on the wall clock, never waiting
+        # for the network. The lockstep truck finishes an iteration in about a second, less
+        # than a process takes to start, so the learner is held (SIGSTOP) until the second
+        # truck is on the bus: it must find the run still going.
+        c.procs["learner"].send_signal(signal.SIGSTOP)
+        try:
+            c.start("truck-rt", "actor", "--id", "truck-rt", "--seed", "12", "--backend", "truck-sim", "--realtime", "--policy", "subgoal")
+            c.wait_for_log("truck-rt", r"drives truck-sim \(real time", 60)
+        finally:
+            c.procs["learner"].send_signal(signal.SIGCONT)
         assert c.wait("learner", 300) == 0, c.log("learner")[-3000:]
         assert c.wait("hw-learner", 120) == 0, c.log("hw-learner")[-3000:]
         rt_log = c.log("truck-rt")
