@@ -778,9 +778,9 @@ def _camera_from_body(body: dict) -> CameraMessage:
 
 
 def encode_camera(msg: CameraMessage) -> bytes:
-    body = dict(dataclasses.asdict(msg), frame=encode_array(np.asarray(msg.frame)))
-    checked = _camera_from_body(body)
-    return _pack("camera", dict(dataclasses.asdict(checked), frame=encode_array(checked.frame)))
+    frame = encode_array(np.asarray(msg.frame))  # once: the check below reads these very bytes
+    checked = _camera_from_body({name: getattr(msg, name) for name in _CAMERA_FIELDS if name != "frame"} | {"frame": frame})
+    return _pack("camera", {name: getattr(checked, name) for name in _CAMERA_FIELDS if name != "frame"} | {"frame": frame})
 
 
 @_on_receipt("camera")

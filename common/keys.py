@@ -45,27 +45,37 @@ def _root(run: str) -> str:
     return f"{ROOT}/{validate_name(run, 'run')}"
 
 
+def _actor_key(run: str, actor_id: str, what: str) -> str:
+    """``lfi/<run>/actor/<id>/<what>``."""
+    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/{what}"
+
+
+def _all_actors(run: str, what: str) -> str:
+    """``lfi/<run>/actor/*/<what>``: the wildcard over every actor's `what`."""
+    return f"{_root(run)}/actor/*/{what}"
+
+
 # -- concrete keys ----------------------------------------------------------------------
 
 
 def actor_state(run: str, actor_id: str) -> str:
     """``lfi/<run>/actor/<id>/state``: the actor's per-step telemetry (to overseer and monitor)."""
-    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/state"
+    return _actor_key(run, actor_id, "state")
 
 
 def actor_camera(run: str, actor_id: str) -> str:
     """``lfi/<run>/actor/<id>/camera``: a downsampled stream of the actor's camera frames (to the monitor; dropped under load)."""
-    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/camera"
+    return _actor_key(run, actor_id, "camera")
 
 
 def actor_road(run: str, actor_id: str) -> str:
     """``lfi/<run>/actor/<id>/road``: the static lines of the road the actor drives (put at start; a queryable answers late monitors)."""
-    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/road"
+    return _actor_key(run, actor_id, "road")
 
 
 def actor_estop(run: str, actor_id: str) -> str:
     """``lfi/<run>/actor/<id>/estop``: stop that vehicle now and keep it stopped (`lfi estop`)."""
-    return f"{_root(run)}/actor/{validate_name(actor_id, 'actor id')}/estop"
+    return _actor_key(run, actor_id, "estop")
 
 
 def overseer_command(run: str, actor_id: str) -> str:
@@ -113,17 +123,22 @@ def alive(run: str, role: str, ident: str) -> str:
 
 def all_actor_states(run: str) -> str:
     """``lfi/<run>/actor/*/state``."""
-    return f"{_root(run)}/actor/*/state"
+    return _all_actors(run, "state")
 
 
 def all_actor_cameras(run: str) -> str:
     """``lfi/<run>/actor/*/camera``."""
-    return f"{_root(run)}/actor/*/camera"
+    return _all_actors(run, "camera")
 
 
 def all_actor_roads(run: str) -> str:
     """``lfi/<run>/actor/*/road``."""
-    return f"{_root(run)}/actor/*/road"
+    return _all_actors(run, "road")
+
+
+def all_overseer_commands(run: str) -> str:
+    """``lfi/<run>/overseer/*/command``."""
+    return f"{_root(run)}/overseer/*/command"
 
 
 def all_alive(run: str) -> str:

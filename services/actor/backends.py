@@ -10,8 +10,8 @@ Three backends implement `services.actor.vehicle.Vehicle`:
 - ``truck``: the real truck (cameras, servo controller, watchdog), real time, from a
   TOML settings file.
 
-`backend_info` says what a backend's policy must look like (commands, frame stack and
-size) without opening anything; `make_vehicle` opens one::
+`BACKENDS` is the registry; `backend_info` says what a backend's policy must look like
+(commands, frame stack and size) without opening anything; `make_vehicle` opens one::
 
     settings = BackendSettings(backend="truck-sim", truck_scenario="mixed")
     with make_vehicle(settings, seed=7) as vehicle:
@@ -21,12 +21,24 @@ size) without opening anything; `make_vehicle` opens one::
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from common.driving import COMMAND_NAMES, TRUCK_COMMAND_NAMES
 from services.actor.highway import WorldSettings
 
-BACKENDS = ("highway", "truck-sim", "truck")
+
+@dataclass(frozen=True)
+class Backend:
+    """One kind of vehicle: its commands, the overseer profile that suits its scale, and
+    how to describe and open one from `BackendSettings`."""
+
+    commands: tuple[str, ...]
+    overseer_profile: str
+    """The `services.overseer.overseer.overseer_profile` for its scale."""
+    shape: Callable[[BackendSettings], tuple[int, int, float, bool]]
+    """(frame_stack, frame_size, control_hz, realtime) of one, from its settings."""
+    open: Callable[[BackendSettings, int], object]
 
 
 @dataclass
@@ -48,7 +60,7 @@ class BackendSettings:
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
-            raise ValueError(f"unknown backend {self.backend!r}; choose one of {BACKENDS}")
+            raise ValueError(f"unknown backend {self.backend!r}; choose one of {tuple(BACKENDS)}")
         if self.backend == "truck" and not self.truck_settings:
             raise ValueError("the truck backend needs its settings file (--settings truck.toml; see deploy/truck.example.toml)")
 
@@ -62,35 +74,50 @@ class BackendInfo:
     frame_size: int
     control_hz: float
     realtime: bool
-    overseer_profile: str
-    """The `services.overseer.overseer.overseer_profile` that suits its scale."""
 
 
 def backend_info(settings: BackendSettings) -> BackendInfo:
-    if settings.backend == "highway":
-        w = settings.world.resolved()
-        return BackendInfo(COMMAND_NAMES, w.frame_stack, w.frame_size, w.policy_hz, settings.realtime, "car")
-    if settings.backend == "truck-sim":
-        from services.actor.truck_sim import TruckSimSettings
-
-        t = TruckSimSettings()
-        return BackendInfo(TRUCK_COMMAND_NAMES, t.frame_stack, t.frame_size, t.policy_hz, settings.realtime, "truck")
-    from services.actor.truck import load_truck_settings
-
-    t = load_truck_settings(settings.truck_settings)
-    return BackendInfo(TRUCK_COMMAND_NAMES, t.frame_stack, t.frame_size, t.control_hz, True, "truck")
+    backend = BACKENDS[settings.backend]
+    return BackendInfo(backend.commands, *backend.shape(settings))
 
 
 def make_vehicle(settings: BackendSettings, seed: int):
     """A new `Vehicle` (connected on `connect()` or on entering it) whose first episode uses `seed` (simulators)."""
-    if settings.backend == "highway":
-        from services.actor.highway import highway_vehicle
+    return BACKENDS[settings.backend].open(settings, seed)
 
-        return highway_vehicle(dataclasses.replace(settings.world, seed=seed), realtime=settings.realtime)
-    if settings.backend == "truck-sim":
-        from services.actor.truck_sim import truck_sim_vehicle
 
-        return truck_sim_vehicle(seed=seed, scenario=settings.truck_scenario, realtime=settings.realtime)
+def _highway_shape(settings: BackendSettings) -> tuple[int, int, float, bool]:
+    w = settings.world.resolved()
+    return w.frame_stack, w.frame_size, w.policy_hz, settings.realtime
+
+
+def _highway_open(settings: BackendSettings, seed: int):
+    from services.actor.highway import highway_vehicle
+
+    return highway_vehicle(dataclasses.replace(settings.world, seed=seed), realtime=settings.realtime)
+
+
+def _truck_sim_shape(settings: BackendSettings) -> tuple[int, int, float, bool]:
+    from services.actor.truck_sim import TruckSimSettings
+
+    t = TruckSimSettings()
+    return t.frame_stack, t.frame_size, t.policy_hz, settings.realtime
+
+
+def _truck_sim_open(settings: BackendSettings, seed: int):
+    from services.actor.truck_sim import truck_sim_vehicle
+
+    return truck_sim_vehicle(seed=seed, scenario=settings.truck_scenario, realtime=settings.realtime)
+
+
+def _truck_shape(settings: BackendSettings) -> tuple[int, int, float, bool]:
+    from services.actor.truck import load_truck_settings
+
+    t = load_truck_settings(settings.truck_settings)
+    return t.frame_stack, t.frame_size, t.control_hz, True
+
+
+def _truck_open(settings: BackendSettings, seed: int):
     from services.actor.truck import TruckVehicle, load_truck_settings
 
     # The truck's episode ids come from its clock (or the settings' first_episode), not
@@ -99,3 +126,10 @@ def make_vehicle(settings: BackendSettings, seed: int):
     if settings.truck_scenario != "mixed":
         truck.command = settings.truck_scenario  # the scenario the operator has set up around it
     return truck
+
+
+BACKENDS: dict[str, Backend] = {
+    "highway": Backend(COMMAND_NAMES, "car", _highway_shape, _highway_open),
+    "truck-sim": Backend(TRUCK_COMMAND_NAMES, "truck", _truck_sim_shape, _truck_sim_open),
+    "truck": Backend(TRUCK_COMMAND_NAMES, "truck", _truck_shape, _truck_open),
+}

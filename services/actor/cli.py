@@ -32,6 +32,7 @@ def rollout_command(
     setup_logging("rollout")
     import logging
 
+    from services.actor.backends import BACKENDS
     from services.actor.backtracker import BacktrackSettings
     from services.actor.highway import WorldSettings
     from services.actor.rollout import RolloutSettings, rollout
@@ -40,7 +41,7 @@ def rollout_command(
     log = logging.getLogger("lfi.rollout")
     rows = []
     for d in delay:
-        base = overseer_profile("car" if backend == "highway" else "truck")
+        base = overseer_profile(BACKENDS[backend].overseer_profile)
         settings = RolloutSettings(
             world=WorldSettings(scenario=scenario, seed=seed, traffic=traffic),
             backend=backend,
@@ -129,9 +130,6 @@ def actor_command(
     with bus.open_session(bus.zenoh_options(connect, listen, mode, zenoh_config)) as session:
         try:
             ActorService(session, settings).run(stop)
-        except ValueError as e:  # settings that do not hold (a truck settings file, a scenario name)
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from e
         except (OSError, CameraError) as e:  # the vehicle's hardware: a serial port or a camera that does not open
             log.error("cannot drive %s: %s", backend, e)
             raise typer.Exit(1) from e

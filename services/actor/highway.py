@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections import deque
 from dataclasses import dataclass
 
 # SDL (under pygame, under highway-env) otherwise turns SIGINT/SIGTERM into a quit
@@ -36,11 +35,13 @@ import numpy as np
 from common.driving import (
     COMMAND_FOLLOW,
     COMMAND_LEFT,
+    COMMAND_NAMES,
     COMMAND_RIGHT,
     Features,
     validate_action,
     wrap_angle,
 )
+from services.actor.simulated import FrameStack, action_space, episode_end, observation_space
 
 SCENARIOS = ("highway", "racetrack")
 
@@ -145,16 +146,10 @@ class DrivingEnv(gym.Env):
             raise RuntimeError("SDL_VIDEODRIVER=dummy makes highway-env frames all zeros; unset it or use 'offscreen'")
         self.settings = (settings or WorldSettings()).resolved()
         s = self.settings
-        self.observation_space = gym.spaces.Dict(
-            {
-                "frames": gym.spaces.Box(0, 255, (s.frame_stack, s.frame_size, s.frame_size), np.uint8),
-                "speed": gym.spaces.Box(-np.inf, np.inf, (), np.float32),
-                "command": gym.spaces.Discrete(3),
-            }
-        )
-        self.action_space = gym.spaces.Box(np.array([-1.0, 0.0], np.float32), np.array([1.0, 1.0], np.float32))
+        self.observation_space = observation_space(s.frame_stack, s.frame_size, len(COMMAND_NAMES))
+        self.action_space = action_space()
         self._env = gym.make(_PER_SCENARIO[s.scenario][0], config=self._highway_config())
-        self._frames: deque[np.ndarray] = deque(maxlen=s.frame_stack)
+        self._frames = FrameStack(s.frame_stack)
         self._episode = -1
         self._episode_seed = -1
         self._rng = np.random.default_rng(s.seed)
@@ -172,9 +167,8 @@ class DrivingEnv(gym.Env):
         super().reset(seed=seed)
         self._rng = np.random.default_rng(seed)
         frame, _ = self._env.reset(seed=seed)
-        self._frames.clear()
-        for _ in range(self.settings.frame_stack):
-            self._frames.append(frame[0])
+        self._frames.reset()
+        self._frames.push(frame[0])
         self._time = 0.0
         self._distance = 0.0
         self._steps = 0
@@ -192,22 +186,14 @@ class DrivingEnv(gym.Env):
         accel = self._speed_control(float(ego.speed), brake=action[1] >= 0.5)
         normalized = np.array([accel / 5.0, action[0] * self.settings.max_steering / (math.pi / 4)])
         frame, _, _, _, _ = self._env.step(normalized)
-        self._frames.append(frame[0])
+        self._frames.push(frame[0])
         self._time += self.settings.dt
         self._steps += 1
         self._distance += float(np.linalg.norm(np.asarray(ego.position) - before))
         self._yaw_rate = wrap_angle(float(ego.heading) - heading_before) / self.settings.dt
         self._plan()
         features = self._features()
-        end_reason = None
-        if features.crashed:
-            end_reason = "crash"
-        elif not features.on_road:
-            end_reason = "departure"
-        truncated = end_reason is None and self._time >= self.settings.episode_seconds - 1e-9
-        if truncated:
-            end_reason = "time_limit"
-        terminated = end_reason in ("crash", "departure")
+        end_reason, terminated, truncated = episode_end(features, self._time, self.settings.episode_seconds)
         return self._observation(features), 0.0, terminated, truncated, {"features": features, "end_reason": end_reason}
 
     def close(self):
@@ -411,7 +397,7 @@ class DrivingEnv(gym.Env):
 
     def _observation(self, features: Features) -> dict:
         return {
-            "frames": np.stack(self._frames),
+            "frames": self._frames.array(),
             "speed": np.float32(features.speed),
             "command": int(features.command),
         }
@@ -420,7 +406,6 @@ class DrivingEnv(gym.Env):
 
 def highway_vehicle(world: WorldSettings, realtime: bool = False):
     """The highway-env world as a `Vehicle` (lockstep unless paced by the wall clock)."""
-    from common.driving import COMMAND_NAMES
     from services.actor.vehicle import GymVehicle
 
     env = DrivingEnv(world)

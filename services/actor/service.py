@@ -111,7 +111,7 @@ class BusOverseerLink:
         self.extra: dict = {}
         self.dropped = 0
         self.on_verdict = None
-        """Called (on Zenoh's thread) with each valid verdict for this actor as it arrives."""
+        """Called (on Zenoh's thread) as each valid verdict for this actor arrives (`Vehicle.heartbeat`)."""
         self.round_trips: list[float] = []
         """Seconds from each state's put to its verdict's arrival."""
         self._sent_at: dict[int, float] = {}
@@ -210,7 +210,7 @@ class WeightSubscriber:
         self._pending: bytes | None = None
         self.refused = 0
         self.on_refused = None
-        """Called with the reason when weights are refused (a real truck's watchdog brakes)."""
+        """Called with the reason when weights are refused (`Vehicle.fault`: a real truck brakes)."""
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -243,7 +243,7 @@ class WeightSubscriber:
             self.refused += 1
             log.error("refused weights: %s; driving on with version %d", e, policy.version)
             if self.on_refused is not None:
-                self.on_refused(str(e))
+                self.on_refused(f"weights refused: {e}")
             return False
         log.info("now driving version %d", policy.version)
         return True
@@ -265,7 +265,6 @@ class Telemetry:
     def __init__(self, session: zenoh.Session, run: str, actor_id: str, camera_every_s: float):
         self.session, self.actor_id, self.camera_every_s = session, actor_id, camera_every_s
         self.camera_key, self.road_key = keys.actor_camera(run, actor_id), keys.actor_road(run, actor_id)
-        self.cameras_sent = 0
         self._road: bytes | None = None
         self._road_scenario: str | None = None
         self._camera_due: tuple[int, float] = (-1, 0.0)
@@ -300,7 +299,6 @@ class Telemetry:
             command=step.command, command_name=vehicle.commands[step.command], driver=step.driver, frame=step.frames[-1],
         )
         put_latest(self.session, self.camera_key, encode_camera(msg))
-        self.cameras_sent += 1
 
     def _on_query(self, query: zenoh.Query) -> None:
         if self._road is not None:
@@ -386,7 +384,6 @@ class ActorService:
         self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
         self.vehicle = None
         """The vehicle being driven now (None between phases)."""
-        self.estopped: str | None = None
         self._estop_sub = session.declare_subscriber(keys.actor_estop(s.run, s.actor_id), self._on_estop)
         clock = "real time" if self.info.realtime else "lockstep"
         log.info("actor %s drives %s (%s, %d commands, seed %d), spool %s", s.actor_id, s.vehicle.backend, clock, len(self.info.commands), s.seed, spool)
@@ -449,9 +446,7 @@ class ActorService:
         vehicle = make_vehicle(s.vehicle, seed)
         vehicle.connect()
         self.vehicle = vehicle
-        watchdog = getattr(vehicle, "watchdog", None)
-        self.link.on_verdict = None if watchdog is None else watchdog.feed
-        self.weights.on_refused = None if watchdog is None else (lambda reason: watchdog.trip(f"weights refused: {reason}"))
+        self.link.on_verdict, self.weights.on_refused = vehicle.heartbeat, vehicle.fault
         policy = ZeroPolicy() if demonstrating else self.policy
         self.policy.track_subgoals(schedule.k)
         self.link.extra = {}
@@ -519,11 +514,8 @@ class ActorService:
             log.error("dropped a malformed e-stop on %s: %s", sample.key_expr, e)
             return
         vehicle = self.vehicle
-        if vehicle is not None and hasattr(vehicle, "estop"):
+        if vehicle is not None:
             vehicle.estop(msg.reason)  # the truck latches its watchdog: braked until a person resets it
-        elif vehicle is not None:
-            vehicle.stop()
-        self.estopped = msg.reason
         log.error("E-STOP (%s): the vehicle is stopped and the actor ends; restart it to drive again", msg.reason)
         self.stop.set()
 

@@ -37,6 +37,7 @@ import zenoh
 
 from common import keys
 from common.codec import CodecError, decode_ack, decode_segment, encode_segment
+from common.durable import fsync_dir
 from common.segment import Segment
 
 log = logging.getLogger(__name__)
@@ -152,7 +153,7 @@ class SegmentShipper:
         with self._cond:
             # Under the lock: the thread may be deleting an acked file of the same name.
             os.replace(tmp, path)
-            _fsync_dir(self.spool_dir)  # the rename itself must survive a crash
+            fsync_dir(self.spool_dir)  # the rename itself must survive a crash
             self._pending.setdefault(segment.segment_id, path)
             self._counters.shipped += 1
             self._cond.notify_all()
@@ -351,9 +352,3 @@ def _lock_spool(path: Path) -> int:
     return fd
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

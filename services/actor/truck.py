@@ -9,7 +9,7 @@ pose for the `Features` the overseer and the metrics read. Usage::
 
     settings = load_truck_settings("deploy/truck.toml")     # see deploy/truck.example.toml
     with TruckVehicle(settings) as truck:                    # neutral pulses, cameras, watchdog
-        # wire truck.watchdog.feed to the overseer link: called on every verdict or heartbeat
+        # the actor calls truck.heartbeat() on every verdict: it feeds the watchdog
         truck.command = "path"                               # c_t, set by the operator or the actor
         ob = truck.start_episode()
         while ob.end_reason is None:                         # "estop" or "time_limit"
@@ -598,7 +598,7 @@ class TruckVehicle(Vehicle):
         self.settings = settings
         self.control_hz, self.frame_size, self.frame_stack = settings.control_hz, settings.frame_size, settings.frame_stack
         self.watchdog = Watchdog(settings.watchdog_s, self._brake_for)
-        """Feed it from the overseer link; trip or e-stop it from anywhere."""
+        """Fed by `heartbeat()` (the overseer link); tripped by `fault()`, latched by `estop()`."""
         self._fuser = FrameFuser(settings.frame_size, settings.frame_stack)
         m = settings.motion
         self._reckoning = DeadReckoning(m.wheelbase / 2, m.max_steering)
@@ -715,6 +715,14 @@ class TruckVehicle(Vehicle):
         if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(self.commands):
             raise ValueError(f"command must be one of {self.commands} or an index into them, got {value!r}")
         self._command = index
+
+    def heartbeat(self) -> None:
+        """A verdict arrived: the watchdog is fed."""
+        self.watchdog.feed()
+
+    def fault(self, reason: str) -> None:
+        """Brake until the next heartbeat."""
+        self.watchdog.trip(reason)
 
     def estop(self, reason: str = "operator") -> None:
         """Brake now and latch: the episode ends ("estop") until `reset_estop()`."""

@@ -54,12 +54,13 @@ import importlib
 import math
 import threading
 from abc import ABC, abstractmethod
-from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import serial
+
+from services.actor.simulated import FrameStack
 
 MAESTRO_SET_TARGET = 0x84
 MAESTRO_CHANNELS = 24
@@ -336,17 +337,13 @@ class FrameFuser:
 
     def __init__(self, frame_size: int = 84, frame_stack: int = 4):
         self.frame_size, self.frame_stack = frame_size, frame_stack
-        self._stack: deque[np.ndarray] = deque(maxlen=frame_stack)
+        self._stack = FrameStack(frame_stack)  # as the simulators stack theirs
 
     def reset(self) -> None:
         """Forget the frames: the next push starts a new episode's stack."""
-        self._stack.clear()
+        self._stack.reset()
 
     def push(self, camera_frames: Sequence[np.ndarray]) -> np.ndarray:
         """Add one step's frames (one per camera) and return the stack."""
-        frame = fuse_frames(camera_frames, self.frame_size)
-        if not self._stack:
-            # As the simulators do: an episode's first observation is its first frame, repeated.
-            self._stack.extend([frame] * (self.frame_stack - 1))
-        self._stack.append(frame)
-        return np.stack(self._stack)
+        self._stack.push(fuse_frames(camera_frames, self.frame_size))
+        return self._stack.array()

@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections import deque
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -57,6 +56,7 @@ from common.driving import (
     validate_action,
     wrap_angle,
 )
+from services.actor.simulated import FrameStack, action_space, episode_end, observation_space
 
 SCENARIOS = ("mixed",) + TRUCK_COMMAND_NAMES
 
@@ -442,19 +442,13 @@ class TruckSimEnv(gym.Env):
     def __init__(self, settings: TruckSimSettings | None = None):
         self.settings = (settings or TruckSimSettings()).resolved()
         s = self.settings
-        self.observation_space = gym.spaces.Dict(
-            {
-                "frames": gym.spaces.Box(0, 255, (s.frame_stack, s.frame_size, s.frame_size), np.uint8),
-                "speed": gym.spaces.Box(-np.inf, np.inf, (), np.float32),
-                "command": gym.spaces.Discrete(len(TRUCK_COMMAND_NAMES)),
-            }
-        )
-        self.action_space = gym.spaces.Box(np.array([-1.0, 0.0], np.float32), np.array([1.0, 1.0], np.float32))
+        self.observation_space = observation_space(s.frame_stack, s.frame_size, len(TRUCK_COMMAND_NAMES))
+        self.action_space = action_space()
         self._track = Path(loop_shape(s.track, s.loop_radius, s.min_bend_radius), s.path_width)
         self._client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self._client.setAdditionalSearchPath(pybullet_data.getDataPath())
         self._projection = self._client.computeProjectionMatrixFOV(s.camera_fov_deg, 1.0, 0.05, 40.0)
-        self._frames: deque[np.ndarray] = deque(maxlen=s.frame_stack)
+        self._frames = FrameStack(s.frame_stack)
         self._episode = -1
         self._episode_seed = -1
         self._closed = False
@@ -491,10 +485,8 @@ class TruckSimEnv(gym.Env):
         self._crowd.start(self._s)
         self._place_walkers()
         self._time, self._distance, self._steps, self._yaw_rate, self._crashed = 0.0, 0.0, 0, 0.0, False
-        frame = self._render()
-        self._frames.clear()
-        for _ in range(self.settings.frame_stack):
-            self._frames.append(frame)
+        self._frames.reset()
+        self._frames.push(self._render())
         features = self._features()
         return self._observation(features), {"features": features, "end_reason": None}
 
@@ -519,17 +511,9 @@ class TruckSimEnv(gym.Env):
         self._distance += math.hypot(x1 - x0, y1 - y0)
         self._yaw_rate = -wrap_angle(yaw1 - yaw0) / s.dt  # clockwise positive
         self._s, self._d = self._path.locate(x1, y1, self._s)
-        self._frames.append(self._render())
+        self._frames.push(self._render())
         features = self._features()
-        end_reason = None
-        if features.crashed:
-            end_reason = "crash"
-        elif not features.on_road:
-            end_reason = "departure"
-        truncated = end_reason is None and self._time >= s.episode_seconds - 1e-9
-        if truncated:
-            end_reason = "time_limit"
-        terminated = end_reason in ("crash", "departure")
+        end_reason, terminated, truncated = episode_end(features, self._time, s.episode_seconds)
         return self._observation(features), 0.0, terminated, truncated, {"features": features, "end_reason": end_reason}
 
     def close(self):
@@ -842,7 +826,7 @@ class TruckSimEnv(gym.Env):
         return float(max(left, 0.0)), float(max(right, 0.0))
 
     def _observation(self, features: Features) -> dict:
-        return {"frames": np.stack(self._frames), "speed": np.float32(features.speed), "command": int(features.command)}
+        return {"frames": self._frames.array(), "speed": np.float32(features.speed), "command": int(features.command)}
 
 
 def truck_sim_vehicle(seed: int, scenario: str = "mixed", realtime: bool = False, settings: TruckSimSettings | None = None):

@@ -86,6 +86,18 @@ class Vehicle(ABC):
     def stop(self) -> None:
         """Brake and centre the steering now (the watchdog's and the e-stop's action)."""
 
+    def heartbeat(self) -> None:
+        """The overseer has just answered (called on Zenoh's thread as each valid verdict
+        arrives). A vehicle with a watchdog feeds it here; a simulator needs nothing."""
+
+    def fault(self, reason: str) -> None:
+        """Something the vehicle must not drive through (weights that failed validation):
+        a real vehicle brakes until its next heartbeat; a simulator needs nothing."""
+
+    def estop(self, reason: str = "operator") -> None:
+        """Stop now and stay stopped (`lfi estop`); the truck also latches its watchdog."""
+        self.stop()
+
     def disconnect(self) -> None:
         """Stop and release the simulator or the hardware. Idempotent."""
 

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from common.codec import MAX_MESSAGE_BYTES, decode_segment, encode_segment
+from common.durable import fsync_dir
 from common.segment import Segment
 
 log = logging.getLogger(__name__)
@@ -81,7 +82,7 @@ class SegmentStore:
             self._fd = None
             raise DatasetError(f"{self.log_path} is open for writing elsewhere (another learner, or a store not closed)") from None
         if created:
-            _fsync_dir(self.path)  # the new file's name must survive a crash too
+            fsync_dir(self.path)  # the new file's name must survive a crash too
         self._segments: dict[str, Segment] = {}
         self._labelled = 0
         try:
@@ -244,12 +245,6 @@ def _write_all(fd: int, data: bytes, offset: int) -> None:
         view, offset = view[n:], offset + n
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # -- sampling ------------------------------------------------------------------------------

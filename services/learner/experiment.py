@@ -27,10 +27,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.driving import COMMAND_NAMES, TRUCK_COMMAND_NAMES
 from common.metrics import RolloutMetrics
 from common.seeding import demonstration_seed, iteration_seed
 from services.actor.actor import Actor, LocalOverseerLink
+from services.actor.backends import BACKENDS
 from services.actor.backtracker import BacktrackSettings, Backtracker
 from services.actor.highway import WorldSettings, highway_vehicle
 from services.actor.noise import NoiseSettings, SteeringNoise
@@ -74,6 +74,8 @@ class ExperimentSettings:
 
     def resolved(self) -> ExperimentSettings:
         """Copy with the top-level choices pushed into the component settings."""
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r}; choose one of {tuple(BACKENDS)}")
         return dataclasses.replace(
             self,
             world=self.world.resolved(),
@@ -81,22 +83,13 @@ class ExperimentSettings:
             backtrack=dataclasses.replace(self.backtrack, mode=self.collect, k=self.k),
             learner=dataclasses.replace(
                 self.learner, policy=self.policy, k=self.k, seed=self.seed,
-                model=dataclasses.replace(self.learner.model, n_commands=n_commands(self.backend)),
+                model=dataclasses.replace(self.learner.model, n_commands=len(BACKENDS[self.backend].commands)),
             ).resolved(),
         )
 
     @property
     def run_dir(self) -> Path:
         return Path(self.runs_dir) / self.run
-
-
-def n_commands(backend: str) -> int:
-    """Command branches of a backend's policy: follow/left/right, or the truck's four."""
-    if backend == "highway":
-        return len(COMMAND_NAMES)
-    if backend in ("truck-sim", "truck"):
-        return len(TRUCK_COMMAND_NAMES)
-    raise ValueError(f"unknown backend {backend!r}")
 
 
 def run_experiment(settings: ExperimentSettings, resume: bool = False) -> list[dict]:

@@ -46,11 +46,6 @@ STATE, VERDICT, METRICS, SCHEDULE = "state", "verdict", "metrics", "schedule"
 CAMERA, ROAD, SUMMARY = "camera", "road", "summary"
 
 
-def all_overseer_commands(run: str) -> str:
-    """``lfi/<run>/overseer/*/command`` (common/keys.py has the concrete key only)."""
-    return f"{keys.ROOT}/{keys.validate_name(run, 'run')}/overseer/*/command"
-
-
 def _key_chunks(run: str, key: str) -> list[str]:
     prefix = f"{keys.ROOT}/{run}/"
     return key[len(prefix) :].split("/") if key.startswith(prefix) else []
@@ -84,7 +79,7 @@ class MonitorService:
         try:
             for kind, key in (
                 (STATE, keys.all_actor_states(run)),
-                (VERDICT, all_overseer_commands(run)),
+                (VERDICT, keys.all_overseer_commands(run)),
                 (METRICS, keys.all_metrics(run)),
                 (SCHEDULE, keys.learner_schedule(run)),
                 (CAMERA, keys.all_actor_cameras(run)),

@@ -11,15 +11,7 @@ from torch import nn
 from common.losses import LOSSES, bottom_loss, branched_loss, subgoal_loss, triplet_distances, triplet_loss
 from common.models import ModelSettings, build_model
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny ops on a shared 2-core machine: a second intra-op thread spin-waits behind
-    # other processes and makes these tests 10-40x slower, never faster.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_bottom_loss_is_bce_plus_squared_steer_error_per_sample():

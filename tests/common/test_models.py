@@ -17,17 +17,9 @@ from common.models import (
     random_shift,
 )
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 SMALL = dict(frame_stack=2, frame_size=36, feature_dim=32, goal_dim=8, hidden=16)
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny ops on a shared 2-core machine: a second intra-op thread spin-waits behind
-    # other processes and makes these tests 10-40x slower, never faster.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def inputs(settings, commands, seed=0):

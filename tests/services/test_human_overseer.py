@@ -11,6 +11,7 @@ test runs `OverseerService` with a `HumanOverseer` behind a Zenoh router on loop
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -320,6 +321,28 @@ def router():
         yield r
 
 
+@contextlib.contextmanager
+def serving(service: OverseerService):
+    """The service's loop in a thread, stopped and joined on leaving the block."""
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield thread
+    finally:
+        stop.set()
+        thread.join(5)
+
+
+def routed(client, service_session, actor: str) -> None:
+    """Wait until states and verdicts of `actor` are routed both ways: the first verdict must not be lost."""
+    states = client.declare_publisher(keys.actor_state(RUN, actor))
+    commands = service_session.declare_publisher(keys.overseer_command(RUN, actor))
+    assert wait_until(lambda: states.matching_status.matching and commands.matching_status.matching, timeout=5)
+    states.undeclare()
+    commands.undeclare()
+
+
 def test_the_service_answers_the_watched_actor_only(router):
     clock = FakeTime()
     with open_session(router.client_options()) as service_session, open_session(router.client_options()) as client:
@@ -329,16 +352,8 @@ def test_the_service_answers_the_watched_actor_only(router):
             OverseerService(service_session, RUN, overseer_profile("car"), "x", overseer=person)
         got: queue.Queue = queue.Queue()
         sub = client.declare_subscriber(f"lfi/{RUN}/overseer/*/command", lambda s: got.put((str(s.key_expr), *decode_verdict(s.payload.to_bytes()))))
-        stop = threading.Event()
-        thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
-        thread.start()
-        try:
-            # Both directions routed before the first state: its verdict must not be lost.
-            states = client.declare_publisher(keys.actor_state(RUN, "car-0"))
-            commands = service_session.declare_publisher(keys.overseer_command(RUN, "car-0"))
-            assert wait_until(lambda: states.matching_status.matching and commands.matching_status.matching, timeout=5)
-            states.undeclare()
-            commands.undeclare()
+        with serving(service) as thread:
+            routed(client, service_session, "car-0")
             verdicts = []
             for step in range(16):  # lockstep, as an actor: the person's clock is set before each state
                 clock.now = step / 5
@@ -354,10 +369,7 @@ def test_the_service_answers_the_watched_actor_only(router):
                 assert v.action is None if v.step not in HELD else np.array_equal(v.action, np.array(HELD[v.step], np.float32))
             assert got.empty()
             assert dataclasses.astuple(service.counters) == (16, 16, len(HELD), 0)
-        finally:
-            stop.set()
-            thread.join(5)
-            sub.undeclare()
+        sub.undeclare()
     assert not thread.is_alive()
 
 
@@ -419,22 +431,12 @@ def test_the_simulated_overseer_leaves_skipped_actors_to_the_person(router):
         service = OverseerService(service_session, RUN, overseer_profile("car"), "sim", skip={"car-0"})
         got: queue.Queue = queue.Queue()
         sub = client.declare_subscriber(f"lfi/{RUN}/overseer/*/command", lambda s: got.put(decode_verdict(s.payload.to_bytes())[0]))
-        stop = threading.Event()
-        thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
-        thread.start()
-        try:
-            states = client.declare_publisher(keys.actor_state(RUN, "car-1"))
-            commands = service_session.declare_publisher(keys.overseer_command(RUN, "car-1"))
-            assert wait_until(lambda: states.matching_status.matching and commands.matching_status.matching, timeout=5)
-            states.undeclare()
-            commands.undeclare()
+        with serving(service) as thread:
+            routed(client, service_session, "car-1")
             for step in range(5):
                 put_reliable(client, keys.actor_state(RUN, "car-0"), encode_state("car-0", 1, at(step), policy_version=0, driver=0))
                 put_reliable(client, keys.actor_state(RUN, "car-1"), encode_state("car-1", 1, at(step), policy_version=0, driver=0))
                 assert got.get(timeout=5) == "car-1"  # car-0's state went first: its verdict would have come first
             assert got.empty() and service.counters.verdicts == 5
-        finally:
-            stop.set()
-            thread.join(5)
-            sub.undeclare()
+        sub.undeclare()
     assert not thread.is_alive()

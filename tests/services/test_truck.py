@@ -245,13 +245,18 @@ def test_watchdog_brakes_on_time_and_recovers(pty, recording):
         assert pty.take(8) == drive
 
 
+def start_driving(truck, pty) -> None:
+    """Start an episode, hear the overseer once and drive one step; the pty's bytes so far are read."""
+    truck.start_episode()
+    pty.take(16)  # connect, start
+    truck.watchdog.feed()
+    truck.send_action([0.0, 0.0])
+    pty.take(8)
+
+
 def test_watchdog_trip_brakes_at_once_and_clears_on_feed(pty, recording):
     with TruckVehicle(truck_settings(pty.port, recording[0])) as truck:
-        truck.start_episode()
-        pty.take(16)
-        truck.watchdog.feed()
-        truck.send_action([0.0, 0.0])
-        pty.take(8)
+        start_driving(truck, pty)
         t0 = time.monotonic()
         truck.watchdog.trip("weights failed validation")
         data, arrived = pty.read(8)
@@ -265,11 +270,7 @@ def test_watchdog_trip_brakes_at_once_and_clears_on_feed(pty, recording):
 
 def test_estop_latches_until_reset(pty, recording):
     with TruckVehicle(truck_settings(pty.port, recording[0])) as truck:
-        truck.start_episode()
-        pty.take(16)
-        truck.watchdog.feed()
-        truck.send_action([0.0, 0.0])
-        pty.take(8)
+        start_driving(truck, pty)
         truck.estop("operator pressed the button")
         assert pty.take(8) == BRAKE
         assert truck.watchdog.feed() is False  # the overseer cannot clear it
