@@ -83,9 +83,12 @@ def overseer_command(run: str, actor_id: str) -> str:
     return f"{_root(run)}/overseer/{validate_name(actor_id, 'actor id')}/command"
 
 
-def learner_ingest(run: str) -> str:
-    """``lfi/<run>/learner/ingest``: segments go here as query payloads; the reply is the ack."""
-    return f"{_root(run)}/learner/ingest"
+def learner_ingest(run: str, actor_id: str) -> str:
+    """``lfi/<run>/learner/ingest/<id>``: actor ``<id>``'s segments go here as query payloads; the reply is the ack.
+
+    The sender's id is in the key so that the access-control list (common/acl.py) lets
+    each actor query only its own; the learner refuses a segment of another actor."""
+    return f"{_root(run)}/learner/ingest/{validate_name(actor_id, 'actor id')}"
 
 
 def learner_weights(run: str) -> str:
@@ -98,9 +101,9 @@ def learner_schedule(run: str) -> str:
     return f"{_root(run)}/learner/schedule"
 
 
-def learner_report(run: str) -> str:
-    """``lfi/<run>/learner/report``: an actor's account of a phase, as a query payload; the reply is the ack."""
-    return f"{_root(run)}/learner/report"
+def learner_report(run: str, actor_id: str) -> str:
+    """``lfi/<run>/learner/report/<id>``: actor ``<id>``'s account of a phase, as a query payload; the reply is the ack (its id in the key as for ingest)."""
+    return f"{_root(run)}/learner/report/{validate_name(actor_id, 'actor id')}"
 
 
 def learner_segments(run: str) -> str:
@@ -141,6 +144,16 @@ def all_overseer_commands(run: str) -> str:
     return f"{_root(run)}/overseer/*/command"
 
 
+def all_learner_ingest(run: str) -> str:
+    """``lfi/<run>/learner/ingest/*``: the learner's ingest queryable."""
+    return f"{_root(run)}/learner/ingest/*"
+
+
+def all_learner_reports(run: str) -> str:
+    """``lfi/<run>/learner/report/*``: the learner's report queryable."""
+    return f"{_root(run)}/learner/report/*"
+
+
 def all_alive(run: str) -> str:
     """``lfi/<run>/alive/**``."""
     return f"{_root(run)}/alive/**"
@@ -166,6 +179,14 @@ def parse_alive(run: str, key: str) -> tuple[str, str]:
 def parse_actor_state(run: str, key: str) -> str:
     """The actor id of an ``lfi/<run>/actor/<id>/state`` key; KeyNameError for any other key."""
     return parse_actor_key(run, key, "state")
+
+
+def parse_learner_key(run: str, key: str, what: str) -> str:
+    """The actor id of an ``lfi/<run>/learner/<what>/<id>`` key (ingest, report); KeyNameError for any other key."""
+    prefix = f"{_root(run)}/learner/{what}/"
+    if not key.startswith(prefix):
+        raise KeyNameError(f"{key!r} is not a learner {what} key {prefix}<id>")
+    return validate_name(key[len(prefix) :], "actor id")
 
 
 def parse_actor_key(run: str, key: str, what: str) -> str:

@@ -372,7 +372,7 @@ class ActorService:
         self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.verdict_wait_log_s, realtime=self.info.realtime)
         self.weights = WeightSubscriber(session, s.run, s.policy)
         self.schedule = ScheduleFollower(session, s.run)
-        self.shipper = SegmentShipper(session, s.run, spool)
+        self.shipper = SegmentShipper(session, s.run, s.actor_id, spool)
         self.policy = LearnedPolicy(self.model_settings)
         self._reports: dict[tuple[int, str], ReportMessage] = {}
         self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
@@ -494,7 +494,7 @@ class ActorService:
 
     def report(self, report: ReportMessage) -> None:
         """Deliver a phase report to the learner, retrying until it is acknowledged."""
-        key, payload, delay = keys.learner_report(self.settings.run), encode_report(report), 0.1
+        key, payload, delay = keys.learner_report(self.settings.run, report.actor_id), encode_report(report), 0.1
         while not self.stop.is_set():
             for reply in self.session.get(key, payload=payload, timeout=5.0):
                 if reply.ok is not None:

@@ -1,13 +1,15 @@
 """The learner's side of durable segment delivery: the ingest queryable, acked only after the fsync.
 
-`IngestServer` declares the queryable on ``lfi/<run>/learner/ingest`` with a FIFO
+`IngestServer` declares the queryable on ``lfi/<run>/learner/ingest/*`` with a FIFO
 channel, so Zenoh's threads only enqueue the queries; the learner's loop thread calls
 `serve_pending` between training steps to hand each payload to the `SegmentStore`
 (which decodes it once, the validation, writes the received bytes as they are and
 fsyncs before it returns) and only then reply with an ack: ``stored`` for a new
 segment, ``duplicate`` for one already held (a re-send after a lost ack: acked so the
 actor deletes its spool file, not stored twice). A payload
-that does not decode gets an error reply and is counted and logged, never raised.
+that does not decode, or a segment of another actor than the one whose key it came on
+(``ingest/<id>``: the access-control list lets each actor query only its own), gets an
+error reply and is counted and logged, never raised.
 Why the loop thread rather than a worker of its own: the store and the sampler are
 single-threaded, and the ``on_segment`` hook that indexes new samples can then touch
 the sampler without locks; an ack waits at most one training step (tens of ms, far
@@ -31,6 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import msgspec
 import zenoh
 
 from common import keys
@@ -61,7 +64,7 @@ class IngestCounters:
 
 
 class IngestServer:
-    """The ``learner/ingest`` queryable and the loop-side work of answering it.
+    """The ``learner/ingest/*`` queryable and the loop-side work of answering it.
 
     ``capacity`` bounds the queries waiting in the channel (past it, Zenoh's receiving
     thread blocks: back-pressure on the actors rather than unbounded memory);
@@ -69,7 +72,7 @@ class IngestServer:
     """
 
     def __init__(self, session: zenoh.Session, run: str, *, capacity: int = 256, max_payload: int = MAX_MESSAGE_BYTES["segment"]):
-        self.key = keys.learner_ingest(run)
+        self.run, self.key = run, keys.all_learner_ingest(run)
         self.max_payload = max_payload
         self._counters = IngestCounters()
         # complete=True: this one queryable holds the whole answer for its key.
@@ -117,9 +120,14 @@ class IngestServer:
             # Checked on the ZBytes, before copying it out.
             self._reject(query, f"payload of {len(payload)} bytes, over the {self.max_payload}-byte cap")
             return None
+        data, key = payload.to_bytes(), str(query.key_expr)
+        sender, claimed = keys.parse_learner_key(self.run, key, "ingest"), _claimed_actor(data)
+        if claimed is not None and claimed != sender:
+            self._reject(query, f"a segment of actor {claimed!r} on the key of {sender!r}")
+            return None
         try:
             # Decoded once (the validation) and stored as the very bytes received; durable (fsynced) when it returns.
-            segment, added = store.add_payload(payload.to_bytes())
+            segment, added = store.add_payload(data)
         except CodecError as e:
             self._reject(query, str(e))
             return None
@@ -128,7 +136,7 @@ class IngestServer:
             log.error("could not store a segment: %s; the actor will re-send it", e)
             _send(query.reply_err, f"learner could not store the segment: {e}"[:500].encode())
             return None
-        _send(query.reply, self.key, encode_ack(segment.segment_id, stored=added, duplicate=not added))
+        _send(query.reply, key, encode_ack(segment.segment_id, stored=added, duplicate=not added))
         if added:
             self._counters.stored += 1
         else:
@@ -156,6 +164,20 @@ class IngestServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _Sender(msgspec.Struct):
+    """The one field of a segment message the sender check reads (msgspec skips the rest, frames included)."""
+
+    actor_id: str = ""
+
+
+def _claimed_actor(data: bytes) -> str | None:
+    """The actor a segment payload says it is from; None if it does not parse (the store's full decode then says why)."""
+    try:
+        return msgspec.msgpack.decode(data, type=_Sender).actor_id
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
 
 
 def _send(reply, *args) -> None:

@@ -3,14 +3,16 @@
 It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
 `Learner`, and answers four keys:
 
-- ``learner/ingest`` (query): a segment; the reply is the acknowledgement, sent after
+- ``learner/ingest/<actor>`` (query): a segment; the reply is the acknowledgement, sent after
   the segment is durable (`IngestServer`); duplicates are acknowledged, stored once.
 - ``learner/weights``: every new version is put here, and a queryable returns the
   latest (late joiners, restarted actors).
 - ``learner/schedule``: what the actors drive next, put on every change and returned
   by a queryable.
-- ``learner/report`` (query): an actor's account of a phase, sent once all its
-  segments are acknowledged; the reply acknowledges it.
+- ``learner/report/<actor>`` (query): an actor's account of a phase, sent once all its
+  segments are acknowledged; the reply acknowledges it. A report (or a segment) of
+  another actor than the key's is refused: the access-control list binds each actor's
+  user to its own keys (common/acl.py), so the key names the sender.
 
 For the monitor it puts a summary of every stored segment on ``learner/segments``
 and, on ``learner/main/metrics``, its counters and losses every 2 s and each
@@ -98,7 +100,7 @@ class LearnerService:
         self._weights_key, self._schedule_key = keys.learner_weights(self.run_name), keys.learner_schedule(self.run_name)
         self._weights_q = session.declare_queryable(self._weights_key, zenoh.handlers.FifoChannel(64), complete=True)
         self._schedule_q = session.declare_queryable(self._schedule_key, zenoh.handlers.FifoChannel(64), complete=True)
-        self._report_q = session.declare_queryable(keys.learner_report(self.run_name), zenoh.handlers.FifoChannel(64), complete=True)
+        self._report_q = session.declare_queryable(keys.all_learner_reports(self.run_name), zenoh.handlers.FifoChannel(64), complete=True)
         self._alive = watch_alive(session, self.run_name)
         self.actors: set[str] = set()
         self.reports: list[ReportMessage] = []
@@ -159,7 +161,10 @@ class LearnerService:
             if payload is None:
                 raise CodecError("report without payload")
             report = decode_report(payload.to_bytes())
-        except CodecError as e:
+            sender = keys.parse_learner_key(self.run_name, str(query.key_expr), "report")
+            if report.actor_id != sender:
+                raise CodecError(f"a report of actor {report.actor_id!r} on the key of {sender!r}")
+        except (CodecError, keys.KeyNameError) as e:
             self.dropped_reports += 1
             log.warning("dropped a report on %s: %s", query.key_expr, e)
             query.reply_err(str(e)[:500].encode())
