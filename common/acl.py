@@ -5,9 +5,9 @@ This module owns the access-control list every secured router of a run enforces
 run's credentials). Zenoh names each user at the handshake (user/password
 authentication), and its ACL decides per message, per direction and per key
 expression; anything not granted here is refused (``default_permission: deny``).
-A grant is written from the role's side with five verbs: `publish` (put, and learn of
-the subscribers), `subscribe`, `serve` (a queryable and its replies), `ask` (queries and
-their replies) and `token` / `watch` (liveliness). An actor is its own user, and every
+A grant is written from the role's side with five verbs: `publish` (put), `subscribe`,
+`serve` (a queryable and its replies), `ask` (queries and their replies) and `token` /
+`watch` (liveliness); every user is told of the run's subscribers and queryables. An actor is its own user, and every
 key it speaks on carries its id, so the list binds it to ``lfi/<run>/actor/<id>/**``,
 its own verdicts and its own ingest and report keys::
 
@@ -54,8 +54,8 @@ class Grant:
 
 
 def publish(*key_exprs: str) -> list[Grant]:
-    """Put on these keys; be told of their subscribers (a publisher that hears of none may send nothing)."""
-    return [Grant(("put",), ("ingress",), key_exprs), Grant(("declare_subscriber",), ("egress",), key_exprs)]
+    """Put on these keys."""
+    return [Grant(("put",), ("ingress",), key_exprs)]
 
 
 def subscribe(*key_exprs: str) -> list[Grant]:
@@ -69,8 +69,15 @@ def serve(*key_exprs: str) -> list[Grant]:
 
 
 def ask(*key_exprs: str) -> list[Grant]:
-    """Query these keys and receive the replies; be told of their queryables."""
-    return [Grant(("query",), ("ingress",), key_exprs), Grant(("reply",), ("egress",), key_exprs), Grant(("declare_queryable",), ("egress",), key_exprs)]
+    """Query these keys and receive the replies."""
+    return [Grant(("query",), ("ingress",), key_exprs), Grant(("reply",), ("egress",), key_exprs)]
+
+
+def told_of_entities(run: str) -> list[Grant]:
+    """Be told of the run's subscribers and queryables (every user): a querier's matching status needs it, and a
+    declaration carries a key expression, no data. The router matches an egress declaration against the grant's keys
+    whole (the learner's ``ingest/*`` is not inside an actor's ``ingest/<id>``), hence the run's whole key space."""
+    return [Grant(("declare_subscriber", "declare_queryable"), ("egress",), (_wild(run, "**"),))]
 
 
 def token(*key_exprs: str) -> list[Grant]:
@@ -147,6 +154,7 @@ def access_control(run: str, actors: list[str] | tuple[str, ...], *, upstream_cn
     policies: list[dict[str, Any]] = []
 
     def add(name: str, subject: dict[str, Any], grants: list[Grant]) -> None:
+        grants = [*told_of_entities(run), *grants]
         ids = [f"{name}/{i}" for i in range(len(grants))]
         rules.extend(
             {"id": rid, "messages": list(g.messages), "flows": list(g.flows), "permission": "allow", "key_exprs": list(g.keys)} for rid, g in zip(ids, grants)

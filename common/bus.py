@@ -2,7 +2,7 @@
 
 This module owns how a process joins the bus. `ZenohOptions` is the one block of
 Zenoh settings every command takes (mode, connect, listen, config file, scouting,
-lease); `zenoh_options` builds it from CLI values (declared on a typer command with
+lease, and the credentials file it logs in with: `common.credentials`); `zenoh_options` builds it from CLI values (declared on a typer command with
 `ConnectOption`, `ListenOption`, `ModeOption`, `ZenohConfigOption`); `zenoh_config` turns it into a
 `zenoh.Config`; `open_session` opens a session that is closed whatever happens (a
 process still holding a callback subscriber hangs at interpreter exit, even after an
@@ -38,6 +38,7 @@ import typer
 import zenoh
 
 from common import keys
+from common.credentials import Credentials, apply_credentials
 from common.settings import flag
 
 log = logging.getLogger(__name__)
@@ -64,6 +65,8 @@ class ZenohOptions:
     """transport/link/tx/lease: how soon a peer that vanished without closing its socket is declared gone (Zenoh's default 10 s)."""
     gossip: bool | None = None
     """scouting/gossip/enabled; False in tests so that loopback sessions learn of no one but who they name; None: Zenoh's default."""
+    credentials: str | None = None
+    """A credentials file (common/credentials.py): the user and password this session logs in with, and the run's CA for TLS links."""
 
     def __post_init__(self):
         if self.mode is not None and self.mode not in MODES:
@@ -107,9 +110,11 @@ class BusSettings:
     """Zenoh mode: client (the default without --zenoh-config), peer or router."""
     zenoh_config: str | None = None
     """A Zenoh JSON5 config file loaded first; the options above override what it sets."""
+    credentials: str | None = None
+    """Credentials file to log in with (lfi credentials makes them; lfi up hands each service its own); none: unauthenticated, which only an --insecure router lets in."""
 
     def options(self) -> ZenohOptions:
-        return zenoh_options(self.connect, self.listen, self.mode.value if self.mode else None, self.zenoh_config)
+        return zenoh_options(self.connect, self.listen, self.mode.value if self.mode else None, self.zenoh_config, self.credentials)
 
 
 def zenoh_options(
@@ -117,6 +122,7 @@ def zenoh_options(
     listen: list[str] | None = None,
     mode: str | None = None,
     zenoh_config: str | None = None,
+    credentials: str | None = None,
 ) -> ZenohOptions:
     """`ZenohOptions` from CLI values, where None means "not given on the command line".
 
@@ -126,8 +132,8 @@ def zenoh_options(
     declare the matching typer flags.
     """
     if zenoh_config is None:
-        return ZenohOptions(mode=mode or "client", connect=list(connect) if connect else [DEFAULT_CONNECT], listen=list(listen or []))
-    return ZenohOptions(mode=mode, connect=list(connect or []), listen=list(listen or []), config_file=zenoh_config)
+        return ZenohOptions(mode=mode or "client", connect=list(connect) if connect else [DEFAULT_CONNECT], listen=list(listen or []), credentials=credentials)
+    return ZenohOptions(mode=mode, connect=list(connect or []), listen=list(listen or []), config_file=zenoh_config, credentials=credentials)
 
 
 def zenoh_config(options: ZenohOptions) -> zenoh.Config:
@@ -155,11 +161,13 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         put("scouting/gossip/enabled", bool(options.gossip))
     if options.link_lease_ms is not None:
         put("transport/link/tx/lease", int(options.link_lease_ms))
+    if options.credentials:
+        apply_credentials(conf, Credentials.load(options.credentials))
     return conf
 
 
 class BusUnreachable(ConnectionError):
-    """No session could be opened: the router (or the peers) named are not there."""
+    """No session could be opened: the router (or the peers) named are not there, or refused this session's credentials."""
 
 
 @contextlib.contextmanager
@@ -174,7 +182,12 @@ def open_session(options: ZenohOptions | zenoh.Config) -> Iterator[zenoh.Session
         session = zenoh.open(conf)
     except zenoh.ZError as e:
         endpoints = ", ".join(options.connect) if isinstance(options, ZenohOptions) and options.connect else "the configured endpoints"
-        raise BusUnreachable(f"cannot reach a Zenoh router at {endpoints} (is `lfi router` running?): {str(e).split(' at ')[0].strip()}") from e
+        # A secured router closes a session without valid credentials at the handshake:
+        # Zenoh reports that as no router reached, so say both.
+        login = "with this --credentials file" if isinstance(options, ZenohOptions) and options.credentials else "without credentials (pass --credentials)"
+        raise BusUnreachable(
+            f"cannot reach a Zenoh router at {endpoints} (is `lfi router` running? a secured one lets no one in {login}): {str(e).split(' at ')[0].strip()}"
+        ) from e
     try:
         yield session
     finally:

@@ -11,6 +11,7 @@ from common.options import settings_command
 from services.actor.cli import actor_command, estop_command
 from services.lab.bench import bench_command
 from services.lab.cli import experiment_command, rollout_command
+from services.lab.credentials import CredentialsSettings, credentials_command
 from services.lab.sweep_cli import report_command, sweep_command
 from services.lab.up import UpSettings, up_command
 from services.learner.cli import export_command, learner_command
@@ -35,6 +36,7 @@ app.command("estop")(estop_command)
 app.command("monitor")(monitor_command)
 app.command("bench")(bench_command)
 app.command("up")(settings_command(UpSettings)(up_command))
+app.command("credentials")(settings_command(CredentialsSettings, config=False)(credentials_command))
 app.command("export")(export_command)
 
 
@@ -54,12 +56,13 @@ def main(
 
 
 def run() -> None:
-    """The `lfi` entry point: the app, with an unreachable router said in one line, not a traceback."""
+    """The `lfi` entry point: the app, with an unreachable router or an unusable credentials file said in one line, not a traceback."""
     from common.bus import BusUnreachable
+    from common.credentials import CredentialsError
 
     try:
         app()
-    except BusUnreachable as e:
+    except (BusUnreachable, CredentialsError) as e:
         typer.echo(f"error: {e}", err=True)
         raise SystemExit(1) from None
 

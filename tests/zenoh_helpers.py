@@ -13,7 +13,10 @@ import threading
 import time
 from collections.abc import Callable
 
+from pathlib import Path
+
 from common.bus import ZenohOptions
+from common.credentials import Secrets
 from services.router import DEFAULT_CONFIG, run_router
 
 
@@ -36,9 +39,13 @@ def wait_until(predicate: Callable[[], object], timeout: float = 5.0, interval: 
 
 
 class RouterThread:
-    """`services.router.run_router` with the deployed config file, on a free loopback port, in a thread."""
+    """`services.router.run_router` with the deployed config file, on a free loopback port, in a thread.
 
-    def __init__(self, port: int | None = None):
+    Without ``secrets`` it has no security (unit tests of one service); with a run's
+    secrets folder (`services.lab.credentials.make_secrets`) it is a secured router of that run."""
+
+    def __init__(self, port: int | None = None, secrets: Path | None = None):
+        self.secrets = secrets
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self._stop = threading.Event()
@@ -48,12 +55,16 @@ class RouterThread:
 
     def _run(self) -> None:
         try:
-            run_router([self.endpoint], DEFAULT_CONFIG, self._stop, ready=self._ready)
+            run_router([self.endpoint], DEFAULT_CONFIG, self._stop, ready=self._ready, secrets=self.secrets)
         except BaseException as e:  # reported by __enter__ instead of vanishing with the thread
             self._error = e
             self._ready.set()
 
-    def client_options(self, **changes) -> ZenohOptions:
+    def client_options(self, user: str | None = None, **changes) -> ZenohOptions:
+        """Options of a client of this router; ``user``: log in as that user of its secrets."""
+        if user is not None:
+            assert self.secrets is not None, "an insecure router has no users"
+            changes["credentials"] = str(Secrets(self.secrets).credentials_file(user))
         return ZenohOptions(**{"mode": "client", "connect": [self.endpoint], "gossip": False, **changes})
 
     def __enter__(self) -> RouterThread:

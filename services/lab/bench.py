@@ -195,7 +195,7 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
 
     port = _free_port()
     endpoint, stop, ready = f"tcp/127.0.0.1:{port}", threading.Event(), threading.Event()
-    router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready}, daemon=True)
+    router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready, "secrets": None}, daemon=True)
     router.start()
     ready.wait(10)
     env = dict(os.environ)
@@ -258,7 +258,7 @@ def ingest_throughput(segments: int = 60, steps: int = 100) -> dict:
 
     port = _free_port()
     endpoint, stop, ready = f"tcp/127.0.0.1:{port}", threading.Event(), threading.Event()
-    router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready}, daemon=True)
+    router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready, "secrets": None}, daemon=True)
     router.start()
     ready.wait(10)
     rng = np.random.default_rng(0)

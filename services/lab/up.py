@@ -12,13 +12,17 @@ With ``--connect ENDPOINT`` it starts only actors, joined to that router (anothe
 host's learner runs the schedule; ``--run`` names its run). Their ids are
 ``<id-prefix>-<i>`` (default prefix: this host's name), refused if already on the bus,
 and their seeds derive from the ids, so hosts neither collide nor drive the same
-worlds. Settings are `UpSettings`, each one option: the launcher's own and the
+worlds. The bus is secured unless ``--insecure`` (which says so loudly): the run's
+secrets (``runs/<run>/secrets/``, `services.lab.credentials`) are made or completed
+before anything starts, the router enforces them, and each service logs in as its own
+user (``--credentials``); with ``--connect``, ``--secrets`` names the bundle the
+learner's host made for this one. Settings are `UpSettings`, each one option: the launcher's own and the
 learner's (the experiment and its schedule, services/learner/settings.py), which the
 learner is handed as ``runs/<run>/config.toml``; the overseer and the actors get the
 few they need as options, from the same values::
 
     lfi up --actors 2 --scenario racetrack --iterations 2
-    lfi up --connect tcp/127.0.0.1:7447 --run r1 --actors 2 --id-prefix host-b
+    lfi up --connect tcp/127.0.0.1:7447 --run r1 --actors 2 --id-prefix host-b --secrets ~/lfi-r1
 """
 
 from __future__ import annotations
@@ -40,7 +44,10 @@ import typer
 
 from common import keys
 from common.backends import BackendName, SimulatorName
+from common.acl import MONITOR, OVERSEER
+from common.acl import LEARNER as LEARNER_USER
 from common.bus import BusSettings
+from common.credentials import SECRETS_NAME, Secrets
 from common.settings import CONFIG_NAME, dump, without
 from services.learner.settings import ExperimentSettings, LearnerServiceSettings
 
@@ -80,6 +87,10 @@ class UpSettings:
     """Start only actors, joined to this router, e.g. tcp/HOST:7447 (another host runs the learner)."""
     id_prefix: str | None = None
     """Actor ids are <id-prefix>-<i>; default car or truck, or with --connect <this host's name>-car (truck)."""
+    secrets: str | None = None
+    """The run's secrets folder (default <runs-dir>/<run>/secrets, made if missing); with --connect, the bundle the learner's host made for this one."""
+    insecure: bool = False
+    """Run the bus with no authentication, access control or encryption (anyone who reaches the router can steer the run); says so loudly."""
 
     def __post_init__(self):
         if self.actors < 1:
@@ -100,6 +111,10 @@ class UpSettings:
                 raise ValueError("--connect joins another host's run: name it with --run")
             if self.viewer != Viewer.none:
                 raise ValueError("--viewer needs the monitor, and --connect starts only actors (run the monitor beside the learner)")
+            if self.secrets is None and not self.insecure:
+                raise ValueError("--connect joins a secured run: give --secrets DIR (the bundle `lfi credentials --bundle` made for this host) or --insecure")
+        if self.secrets is not None and self.insecure:
+            raise ValueError("--secrets and --insecure: choose one")
 
     def rebase(self) -> UpSettings:
         """The defaults for the experiment's backend (its overseer profile, as `ExperimentSettings.rebase`)."""
@@ -134,7 +149,15 @@ class UpSettings:
         run = e.run or f"{e.world_name}-{e.policy}-{e.collect}-{datetime.now():%Y%m%d-%H%M%S}"
         prefix = self.id_prefix or (self.vehicle if self.connect is None else f"{host_name()}-{self.vehicle}")
         learner = dataclasses.replace(self.learner, experiment=dataclasses.replace(e, run=run))
-        return dataclasses.replace(self, learner=learner, id_prefix=prefix)
+        secrets = self.secrets or (None if self.insecure else str(Path(e.runs_dir) / run / SECRETS_NAME))
+        return dataclasses.replace(self, learner=learner, id_prefix=prefix, secrets=secrets)
+
+    def credentials(self, user: str) -> str | None:
+        """The credentials file ``user`` logs in with (None: --insecure)."""
+        return None if self.secrets is None else str(Secrets(Path(self.secrets)).credentials_file(user))
+
+    def actor_ids(self) -> list[str]:
+        return [f"{self.id_prefix}-{i}" for i in range(self.actors)]
 
 
 def host_name() -> str:
@@ -162,7 +185,7 @@ def actor_seed(s: UpSettings, i: int, ident: str) -> int:
 
 def learner_settings(s: UpSettings) -> LearnerServiceSettings:
     """What the learner of a resolved `UpSettings` runs: its settings, waiting for our actors, on our router."""
-    return dataclasses.replace(s.learner, min_actors=s.actors, bus=BusSettings(connect=[s.endpoint]))
+    return dataclasses.replace(s.learner, min_actors=s.actors, bus=BusSettings(connect=[s.endpoint], credentials=s.credentials(LEARNER_USER)))
 
 
 def config_path(s: UpSettings) -> Path:
@@ -177,18 +200,23 @@ def plan(s: UpSettings) -> list[Planned]:
     other services get the few they need as options, from the same values."""
     e = s.experiment
     run = ("--run", s.run, "--connect", s.endpoint)
+
+    def login(user: str) -> tuple[str, ...]:
+        path = s.credentials(user)
+        return () if path is None else ("--credentials", path)
+
     out = []
     if s.connect is None:
-        out.append(Planned("router", ("router", "--listen", s.endpoint), None))
+        security = ("--insecure",) if s.secrets is None else ("--secrets", s.secrets)
+        out.append(Planned("router", ("router", "--listen", s.endpoint, *security), None))
         out.append(Planned("learner", ("learner", "--config", str(config_path(s)), *run), ("learner", "main")))
         overseer = ("--profile", s.vehicle, "--delay", str(e.overseer.delay.seconds), "--jitter", str(e.overseer.delay.jitter), "--seed", str(e.seed))
-        out.append(Planned("overseer", ("overseer", *run, *overseer), ("overseer", "sim")))
-        out.append(Planned("monitor", ("monitor", *run, "--runs-dir", e.runs_dir, "--viewer", str(s.viewer)), ("monitor", "main")))
+        out.append(Planned("overseer", ("overseer", *run, *login(OVERSEER), *overseer), ("overseer", "sim")))
+        out.append(Planned("monitor", ("monitor", *run, *login(MONITOR), "--runs-dir", e.runs_dir, "--viewer", str(s.viewer)), ("monitor", "main")))
     world = ("--scenario", str(e.world.scenario), *(("--traffic", str(e.world.traffic)) if e.world.traffic is not None else ()))
-    for i in range(s.actors):
-        ident = f"{s.id_prefix}-{i}"
+    for i, ident in enumerate(s.actor_ids()):
         out.append(Planned(f"actor-{i}", (
-            "actor", *run, "--id", ident, "--seed", str(actor_seed(s, i, ident)), "--backend", str(e.backend), *world,
+            "actor", *run, *login(ident), "--id", ident, "--seed", str(actor_seed(s, i, ident)), "--backend", str(e.backend), *world,
             "--truck-scenario", str(e.truck_scenario), "--policy", str(e.policy), "--encoder", str(e.learner.model.encoder), "--runs-dir", e.runs_dir,
         ), ("actor", ident)))  # fmt: skip
     return out
@@ -223,6 +251,7 @@ def up_command(settings: UpSettings) -> None:
     With --connect, start only actors, joined to another host's router and run. Ctrl-C or TERM stops every process started here.
     """
     # Here, not at the top: `lfi --help` stays instant without numpy, zenoh and rich.
+    from common.credentials import CredentialsError
     from services.lab.cluster import Cluster, ServiceDied
     from services.lab.progress import RunProgress
 
@@ -256,6 +285,9 @@ def up_command(settings: UpSettings) -> None:
     except TimeoutError as e:
         say(str(e))
         code = 1
+    except CredentialsError as e:
+        say(str(e))
+        code = 2
     finally:
         cluster.close()
         for sig, handler in previous.items():
@@ -271,11 +303,12 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
     from services.lab.progress import PlainView, ProgressFeed, RichView
 
     planned = plan(s)
+    prepare_security(s)
     if s.connect is None:
         write_learner_config(s)
         start(c, planned[0])
         planned = planned[1:]
-    session = c.join(ZenohOptions(connect=[s.endpoint]), router=None if s.connect else "router")
+    session = c.join(ZenohOptions(connect=[s.endpoint], credentials=s.credentials(MONITOR)), router=None if s.connect else "router")
     if s.connect is not None:
         ours = {p.token for p in planned}
         taken = sorted(ident for role, ident in c.present() if (role, ident) in ours)
@@ -291,6 +324,28 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
             watch(c, s, feed, view)
     finally:
         feed.close()
+
+
+def prepare_security(s: UpSettings) -> None:
+    """Make or complete the run's secrets (here), or check that the bundle holds our actors (--connect); say so loudly if --insecure."""
+    from common.credentials import CredentialsError
+    from services.lab.credentials import make_secrets
+    from services.router import warn_insecure
+
+    if s.secrets is None:
+        warn_insecure(s.endpoint)
+        return
+    if s.connect is None:
+        make_secrets(s.run, Path(s.secrets), s.actor_ids())
+        say(f"secured: users, access control and certificates in {s.secrets}")
+        return
+    bundle = Secrets(Path(s.secrets))
+    missing = [u for u in (MONITOR, *s.actor_ids()) if not bundle.credentials_file(u).exists()]
+    if missing:
+        raise CredentialsError(
+            f"{bundle.root} holds no credentials for {', '.join(missing)}: on the learner's host, "
+            f"`lfi credentials --run {s.run} {' '.join(s.actor_ids())} --bundle NAME` and copy that bundle here"
+        )
 
 
 def start(c: Cluster, p: Planned) -> None:

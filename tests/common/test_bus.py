@@ -295,7 +295,7 @@ def test_liveliness_delete_after_sigkill(router):
 
 def test_router_process_stops_cleanly_on_sigterm():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    script = f"import logging; logging.basicConfig(level=logging.INFO); from services.router import run_router; run_router([{endpoint!r}])"
+    script = f"import logging; logging.basicConfig(level=logging.INFO); from services.router import run_router; run_router([{endpoint!r}], secrets=None)"
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
         lines = []

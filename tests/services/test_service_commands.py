@@ -151,11 +151,13 @@ def test_router_help_file_and_flags(tmp_path: Path, monkeypatch):
     monkeypatch.setattr(services.router, "run_router", lambda **kwargs: got.append(kwargs))
     config = tmp_path / "router.toml"
     config.write_text('listen = ["tcp/127.0.0.1:7500"]\nconnect = ["tcp/10.0.0.2:7447"]\n')
-    assert invoke(["router", "--config", str(config), "--listen", "tcp/127.0.0.1:7501", "--listen", "tcp/127.0.0.1:7502"]).exit_code == 0
-    assert invoke(["router"]).exit_code == 0
+    assert invoke(["router", "--config", str(config), "--listen", "tcp/127.0.0.1:7501", "--listen", "tcp/127.0.0.1:7502", "--insecure"]).exit_code == 0
+    assert invoke(["router", "--secrets", str(tmp_path / "s")]).exit_code == 0
+    refused = invoke(["router"])  # neither secrets nor --insecure: nothing starts
+    assert refused.exit_code == 2 and "--secrets DIR" in refused.output and "--insecure" in refused.output
     assert got == [
-        {"listen": ["tcp/127.0.0.1:7501", "tcp/127.0.0.1:7502"], "config_file": DEFAULT_CONFIG, "connect": ["tcp/10.0.0.2:7447"]},
-        {"listen": [], "config_file": DEFAULT_CONFIG, "connect": []},
+        {"listen": ["tcp/127.0.0.1:7501", "tcp/127.0.0.1:7502"], "config_file": DEFAULT_CONFIG, "connect": ["tcp/10.0.0.2:7447"], "secrets": None},
+        {"listen": [], "config_file": DEFAULT_CONFIG, "connect": [], "secrets": tmp_path / "s"},
     ]
 
 
