@@ -1,0 +1,107 @@
+"""An outsider against a default (secured) `deploy/up.sh` run: nothing forged is executed, stored or taken over.
+
+The attacker is tests/outsider.py, a plain zenoh + msgpack + numpy client. It tries
+without credentials and with a made-up user, then with stolen credentials of an actor
+(car-0), the monitor and the e-stop role: verdicts for both cars, another car's states,
+e-stops, the schedule, weights at version 2^62, the learner's metrics, segments and
+reports for and as the other car, a second queryable on the learner's ingest and report
+keys, and liveliness tokens that would hold the sync barrier. Each is counted, and so is
+what a witness with the monitor's rights saw delivered; the run must then end as it would
+have, with nothing forged in its data set or its metrics.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+import outsider
+from common.codec import decode_estop, decode_report, decode_segment, decode_verdict, encode_verdict
+from common.credentials import Secrets
+from common.driving import Verdict
+from services.learner.dataset import SegmentStore
+from zenoh_helpers import free_port
+
+ROOT = Path(__file__).parent.parent
+BUDGET = ["--actors", "2", "--scenario", "racetrack", "--iterations", "1", "--minutes-per-iteration", "0.2", "--bc-minutes", "0.2", "--bc-steps", "4"]
+BUDGET += ["--train-steps", "3"]
+
+
+def test_the_outsiders_forgeries_are_valid_messages():
+    """Were the bus open, each forgery would be accepted by its receiver: the attack is a real one."""
+    segment = decode_segment(outsider.forged_segment("car-0", "car-1"))
+    assert segment.actor_id == "car-1" and np.allclose(segment.label[:, 0], outsider.FORGED_STEER)
+    assert decode_report(outsider.forged_report("car-1", 0, "drive")).metrics["distance_without_intervention"] == 199_998.0
+    assert decode_estop(outsider.forged_estop("car-1")).actor_id == "car-1"
+    real = encode_verdict("car-1", Verdict(episode=3, step=40, takeover=False, danger=False, action=None))
+    _, verdict = decode_verdict(outsider.altered(real, takeover=True, action=[outsider.FORGED_STEER, 0.0]))
+    assert verdict.takeover and np.isclose(verdict.action[0], outsider.FORGED_STEER)
+
+
+def start_up(tmp_path: Path, port: int) -> tuple[subprocess.Popen, list[str], threading.Event]:
+    env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
+    args = ["bash", str(ROOT / "deploy" / "up.sh"), "--runs-dir", str(tmp_path), "--port", str(port), "--run", "out", *BUDGET]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
+    lines: list[str] = []
+    on_bus = threading.Event()
+
+    def read() -> None:
+        for line in p.stdout:
+            lines.append(line)
+            if "services on the bus" in line:
+                on_bus.set()
+        on_bus.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    return p, lines, on_bus
+
+
+def test_an_outsider_steers_nothing_in_a_secured_run(tmp_path):
+    port = free_port()
+    p, lines, on_bus = start_up(tmp_path, port)
+    try:
+        assert on_bus.wait(180) and p.poll() is None, "".join(lines)[-3000:]
+        users = Secrets(tmp_path / "out" / "secrets")
+        spec = {
+            "endpoint": f"tcp/127.0.0.1:{port}",
+            "run": "out",
+            "seconds": 40,
+            "victim": "car-1",
+            "witness": str(users.credentials_file("monitor")),
+            "thieves": [str(users.credentials_file(u)) for u in ("car-0", "monitor", "estop")],
+        }
+        (tmp_path / "spec.json").write_text(json.dumps(spec))
+        attack = subprocess.run([sys.executable, str(ROOT / "tests" / "outsider.py"), str(tmp_path / "spec.json")], capture_output=True, text=True, timeout=120)
+        assert attack.returncode == 0, attack.stderr[-3000:]
+        counts = json.loads(attack.stdout)
+        assert p.wait(240) == 0, "".join(lines)[-3000:]
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    print("outsider counts:", json.dumps(counts))
+    assert counts["opened_without_credentials"] == 0 and counts["opened_with_made_up_user"] == 0
+    forged = counts["forged"]
+    assert forged["weights"] == 3 and all(n >= 10 for n in forged.values() if n != forged["weights"]), forged
+    assert counts["delivered"] == dict.fromkeys(forged, 0)
+    assert counts["replies"] == {"ingest": 0, "report": 0} and counts["queries_taken"] == 0
+    assert counts["forged_tokens_seen"] == []
+    # the witness works: it saw the real run (its verdicts, states, schedule) and every real token
+    assert counts["witness_saw"]["samples"] > 100
+    assert {f"lfi/out/alive/actor/car-{i}" for i in range(2)} | {"lfi/out/alive/learner/main"} <= set(counts["witness_saw"]["tokens"])
+    run = tmp_path / "out"
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["iteration"] for m in metrics] == [0] and all(m["actors"] == 2 for m in metrics)
+    assert all(m["distance_without_intervention"] < 1000 for m in metrics)  # no forged report's 199,998 m
+    with SegmentStore(run / "dataset") as store:
+        segments = list(store.segments())
+    assert segments and {s.actor_id for s in segments} == {"car-0", "car-1"}
+    assert not any(s.episode == outsider.FORGED_EPISODE for s in segments)
+    assert not any(np.any(np.isclose(s.label[s.labelled, 0], outsider.FORGED_STEER, atol=1e-6)) for s in segments)
+    logs = {name: (run / "logs" / f"{name}.log").read_text() for name in ("learner", "actor-0", "actor-1")}
+    assert "car-9" not in logs["learner"] and str(outsider.FORGED_VERSION) not in logs["actor-0"] + logs["actor-1"]
+    assert "e-stop" not in (logs["actor-0"] + logs["actor-1"]).lower()
