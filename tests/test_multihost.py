@@ -1,5 +1,7 @@
-"""The README's multi-host recipe on loopback: host A's router, learner and overseer; host B's router, meshed
-with A's, and its actors started by `lfi up --connect` with an id prefix. A second host B with the same
+"""The README's multi-host recipe on loopback, secured as by default: host A makes the run's secrets and a
+bundle for host B's actors, and runs its router (TLS towards "the LAN", here a second loopback port),
+learner and overseer, each as its own user; host B's router meshes with A's over TLS with the bundle, and
+its actors start by `lfi up --connect --secrets BUNDLE` with an id prefix. A second host B with the same
 prefix is refused; the table host B prints is the learner's, number for number."""
 
 import re
@@ -9,31 +11,41 @@ import time
 from pathlib import Path
 
 from common.bus import ZenohOptions
+from common.credentials import Secrets
 from services.lab.cluster import Cluster
 from services.learner.dataset import SegmentStore
 from services.learner.run import format_summary, read_metrics
 from zenoh_helpers import free_port
 
 ROOT = Path(__file__).parent.parent
+LFI = [sys.executable, "-m", "services.cli"]
 BUDGET = ["--iterations", "2", "--minutes-per-iteration", "0.2", "--bc-minutes", "0.2", "--bc-steps", "4", "--train-steps", "3"]
 
 
 def up(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services.cli", "up", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
+    return subprocess.Popen([*LFI, "up", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
 
 
 def test_the_multi_host_recipe_runs_as_written_on_two_loopback_routers(tmp_path):
-    a_local, a_lan, b_local = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
+    a_local, b_local = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    a_lan = f"tls/127.0.0.1:{free_port()}"
+    made = subprocess.run([*LFI, "credentials", "--run", "r1", "--runs-dir", str(tmp_path / "a"), "host-b-0", "host-b-1", "--bundle", "host-b"],
+                          capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    secrets = Secrets(tmp_path / "a" / "r1" / "secrets")
+    bundle = str(secrets.root / "bundles" / "host-b")  # what host B is handed (scp -rp)
+    login = {user: ("--credentials", str(secrets.credentials_file(user))) for user in ("learner", "overseer", "monitor")}
     with Cluster("r1", tmp_path / "a" / "logs") as host_a, Cluster("r1", tmp_path / "b" / "logs") as host_b:
-        # host A: its router listens on loopback and on "the LAN" (here a second loopback port)
-        host_a.start("router", "router", "--listen", a_local, "--listen", a_lan, stop_last=True)
-        host_a.join(ZenohOptions(connect=[a_local]), router="router")
-        host_a.start("learner", "learner", "--run", "r1", "--min-actors", "2", "--connect", a_local, "--runs-dir", str(tmp_path / "a"),
+        # host A: its router listens on loopback and, over TLS, on "the LAN" (here a second loopback port)
+        host_a.start("router", "router", "--secrets", str(secrets.root), "--listen", a_local, "--listen", a_lan, stop_last=True)
+        host_a.join(ZenohOptions(connect=[a_local], credentials=login["monitor"][1]), router="router")
+        host_a.start("learner", "learner", "--run", "r1", "--min-actors", "2", "--connect", a_local, *login["learner"], "--runs-dir", str(tmp_path / "a"),
                      "--scenario", "racetrack", *BUDGET, token=("learner", "main"))  # fmt: skip
-        host_a.start("overseer", "overseer", "--run", "r1", "--connect", a_local, token=("overseer", "sim"))
-        # host B: its own router, meshed with host A's
-        host_b.start("router", "router", "--listen", b_local, "--connect", a_lan, stop_last=True)
-        actors = up("--connect", b_local, "--run", "r1", "--actors", "2", "--id-prefix", "host-b", "--scenario", "racetrack", "--runs-dir", str(tmp_path / "b"))
+        host_a.start("overseer", "overseer", "--run", "r1", "--connect", a_local, *login["overseer"], token=("overseer", "sim"))
+        # host B: its own router, meshed with host A's over TLS, with the bundle
+        host_b.start("router", "router", "--secrets", bundle, "--listen", b_local, "--connect", a_lan, stop_last=True)
+        actors = up("--connect", b_local, "--run", "r1", "--actors", "2", "--id-prefix", "host-b", "--scenario", "racetrack", "--runs-dir", str(tmp_path / "b"),
+                    "--secrets", bundle)  # fmt: skip
         again = None
         try:
             host_a.wait_on_bus(["learner", "overseer"], timeout=120)
@@ -41,7 +53,7 @@ def test_the_multi_host_recipe_runs_as_written_on_two_loopback_routers(tmp_path)
             while not re.search(r"actor host-b-1 joined", host_a.log("learner")) or not re.search(r"actor host-b-0 joined", host_a.log("learner")):
                 assert time.monotonic() < deadline and actors.poll() is None, host_a.log("learner")[-2000:]
                 time.sleep(0.1)
-            again = up("--connect", b_local, "--run", "r1", "--actors", "1", "--id-prefix", "host-b", "--runs-dir", str(tmp_path / "b2"))
+            again = up("--connect", b_local, "--run", "r1", "--actors", "1", "--id-prefix", "host-b", "--runs-dir", str(tmp_path / "b2"), "--secrets", bundle)
             _, refused = again.communicate(timeout=120)
             out, err = actors.communicate(timeout=240)
         finally:
