@@ -9,6 +9,11 @@ Imported as ``cluster_helpers`` (tests/conftest.py puts tests/ on sys.path)::
 
 Each service gets the run, the router and (learner, actor) ``<tmp>/runs`` as its
 runs dir, and logs to ``<tmp>/logs/<name>.log``; every process is stopped on exit.
+The bus is secured as `lfi up`'s is: the run's secrets in ``<tmp>/secrets`` (a user
+for each role and for each of ``actors``), a router that enforces them, and each
+service logged in as its own user (an actor as its ``--id``); a test's own session
+logs in with ``c.router.client_options("<user>")``. ``secure=False``: an insecure
+router, for what a secured one cannot be (one router for two runs).
 """
 
 from __future__ import annotations
@@ -20,18 +25,25 @@ import time
 from pathlib import Path
 
 from services.lab import cluster
+from services.lab.credentials import make_secrets
 from zenoh_helpers import RouterThread
 
 LFI = [sys.executable, "-m", "services.cli"]
 ROOT = Path(__file__).parent.parent
 
 
+ACTORS = ("car-0", "car-1", "car-9", "truck-0", "truck-rt")
+"""The actor users a test cluster's secrets hold (a router reads its users when it starts)."""
+ROLE_OF = {"learner": "learner", "overseer": "overseer", "monitor": "monitor", "estop": "estop"}
+
+
 class Cluster(cluster.Cluster):
-    def __init__(self, tmp_path: Path, run: str):
+    def __init__(self, tmp_path: Path, run: str, *, secure: bool = True, actors: tuple[str, ...] = ACTORS):
         self.tmp = Path(tmp_path)
         self.runs_dir = self.tmp / "runs"
         super().__init__(run, self.tmp / "logs", command=LFI, cwd=ROOT, grace_s=15.0)
-        self.router = RouterThread()
+        self.secrets = make_secrets(run, self.tmp / "secrets", actors) if secure else None
+        self.router = RouterThread(secrets=self.secrets.root if self.secrets else None)
 
     @property
     def endpoint(self) -> str:
@@ -47,14 +59,17 @@ class Cluster(cluster.Cluster):
         finally:
             self.router.__exit__(*exc)
 
-    def common(self, command: str) -> list[str]:
-        args = ["--run", self.run, "--connect", self.endpoint]
+    def common(self, command: str, args: tuple[str, ...] = ()) -> list[str]:
+        out = ["--run", self.run, "--connect", self.endpoint]
         if command in ("learner", "actor"):
-            args += ["--runs-dir", str(self.runs_dir)]
-        return args
+            out += ["--runs-dir", str(self.runs_dir)]
+        user = args[args.index("--id") + 1] if command == "actor" else ROLE_OF.get(command)
+        if self.secrets is not None and user is not None:
+            out += ["--credentials", str(self.secrets.credentials_file(user))]
+        return out
 
     def start(self, name: str, command: str, *args: str, **options) -> subprocess.Popen:  # type: ignore[override]
-        return super().start(name, command, *self.common(command), *args, **options)
+        return super().start(name, command, *self.common(command, args), *args, **options)
 
     def wait_for_log(self, name: str, pattern: str, timeout: float = 60.0) -> re.Match:
         deadline = time.monotonic() + timeout

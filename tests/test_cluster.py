@@ -83,7 +83,7 @@ def test_one_actor_on_the_bus_builds_the_same_data_set_as_one_process(tmp_path):
     expected = segments(tmp_path / "solo" / "solo")
 
     states = []
-    with Cluster(tmp_path, "bus") as c, open_session(c.router.client_options()) as watcher:
+    with Cluster(tmp_path, "bus") as c, open_session(c.router.client_options("monitor")) as watcher:
         watcher.declare_subscriber(keys.all_actor_states("bus"), lambda sample: states.append(sample.payload.to_bytes()))
         c.start("learner", "learner", *learner_args(2))
         c.start("overseer", "overseer", "--seed", str(SEED))
@@ -162,25 +162,28 @@ def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_pat
         c.start("a0", "actor", *actor_args("car-0", 1))
         c.wait_for_log("a0", r"iteration 0: drive for", 120)
         schedule = encode_schedule(ScheduleMessage(0, "drive", 0, 1.0, "lbb", 3, 5, 5, 100))
-        with open_session(c.router.client_options()) as s:
-            for key, payload in [
-                (keys.actor_state(run, "car-0"), b"\x93garbage"),
-                (keys.actor_state(run, "car-9"), b""),
-                (keys.overseer_command(run, "car-0"), b"\xc1"),
-                (keys.learner_weights(run), b"not weights"),
-                (keys.learner_schedule(run), schedule[:-3]),
-                (keys.learner_schedule(run), schedule.replace(b"\xa1v\x01", b"\xa1v\x63", 1)),
-            ]:
+        # Garbage from senders the access-control list lets send on each key (their users, broken): what the
+        # receivers' own checks must catch. (What no user may send is tests/test_outsider.py's.)
+        for user, key, payload in [
+            ("car-0", keys.actor_state(run, "car-0"), b"\x93garbage"),
+            ("car-9", keys.actor_state(run, "car-9"), b""),
+            ("overseer", keys.overseer_command(run, "car-0"), b"\xc1"),
+            ("learner", keys.learner_weights(run), b"not weights"),
+            ("learner", keys.learner_schedule(run), schedule[:-3]),
+            ("learner", keys.learner_schedule(run), schedule.replace(b"\xa1v\x01", b"\xa1v\x63", 1)),
+        ]:
+            with open_session(c.router.client_options(user)) as s:
                 s.put(key, payload)
-            errors = []
+        errors = []
+        with open_session(c.router.client_options("car-0")) as s:
             for key, payload in [
-                (keys.learner_ingest(run), b"junk"),
-                (keys.learner_ingest(run), bytes(65 * 1024 * 1024)),
-                (keys.learner_report(run), b"\x80"),
+                (keys.learner_ingest(run, "car-0"), b"junk"),
+                (keys.learner_ingest(run, "car-0"), bytes(65 * 1024 * 1024)),
+                (keys.learner_report(run, "car-0"), b"\x80"),
             ]:
                 for reply in s.get(key, payload=payload, timeout=10):
                     errors.append(reply.err is not None)
-            assert errors == [True, True, True]
+        assert errors == [True, True, True]
         assert c.wait("learner", 180) == 0
         assert c.wait("a0", 30) == 0
         logs = {name: c.log(name) for name in ("learner", "overseer", "a0")}

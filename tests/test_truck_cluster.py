@@ -155,7 +155,7 @@ def test_the_real_truck_backend_brakes_within_its_watchdog_time_when_the_oversee
 
 
 def test_a_pybullet_truck_joins_a_truck_run_beside_a_highway_run_and_a_realtime_truck_follows(tmp_path):
-    with Cluster(tmp_path, "trk") as c:
+    with Cluster(tmp_path, "trk", secure=False) as c:  # a secured router serves the one run its secrets are for
         # A highway run on the same router: its own run name, learner, overseer and car.
         hw = ["--run", "hw"]
         c.start("hw-learner", "learner", *hw, "--scenario", "racetrack", *truck_learner_args("highway", 2, 0.2, 0.2)[2:])
@@ -229,7 +229,7 @@ def test_refused_weights_brake_the_truck_briefly_and_lfi_estop_stops_it_for_good
             # (until the next verdict) and the truck drives on with the version it has.
             c.wait_for_log("truck", r"iteration 1: drive for", 90)
             time.sleep(1.0)
-            with open_session(c.router.client_options()) as s:
+            with open_session(c.router.client_options("learner")) as s:
                 put_at = time.monotonic()
                 put_reliable(s, keys.learner_weights("hw-estop"), b"\x93garbage")
             c.wait_for_log("truck", r"watchdog tripped: weights refused", 10)
@@ -240,7 +240,7 @@ def test_refused_weights_brake_the_truck_briefly_and_lfi_estop_stops_it_for_good
                 time.sleep(0.05)
             assert sum(t == CRUISE for _, _, t in controller.throttle_after(put_at + 0.5)) >= 5, c.log("truck")[-2000:]
             sent = subprocess.run(
-                [*LFI, "estop", "truck-0", "--run", "hw-estop", "--reason", "test", "--connect", c.endpoint],
+                [*LFI, "estop", "truck-0", "--run", "hw-estop", "--reason", "test", "--connect", c.endpoint, *c.common("estop")[4:]],
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             done_at = time.monotonic()

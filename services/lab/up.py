@@ -111,8 +111,6 @@ class UpSettings:
                 raise ValueError("--connect joins another host's run: name it with --run")
             if self.viewer != Viewer.none:
                 raise ValueError("--viewer needs the monitor, and --connect starts only actors (run the monitor beside the learner)")
-            if self.secrets is None and not self.insecure:
-                raise ValueError("--connect joins a secured run: give --secrets DIR (the bundle `lfi credentials --bundle` made for this host) or --insecure")
         if self.secrets is not None and self.insecure:
             raise ValueError("--secrets and --insecure: choose one")
 
@@ -149,7 +147,7 @@ class UpSettings:
         run = e.run or f"{e.world_name}-{e.policy}-{e.collect}-{datetime.now():%Y%m%d-%H%M%S}"
         prefix = self.id_prefix or (self.vehicle if self.connect is None else f"{host_name()}-{self.vehicle}")
         learner = dataclasses.replace(self.learner, experiment=dataclasses.replace(e, run=run))
-        secrets = self.secrets or (None if self.insecure else str(Path(e.runs_dir) / run / SECRETS_NAME))
+        secrets = self.secrets or (None if self.insecure or self.connect else str(Path(e.runs_dir) / run / SECRETS_NAME))
         return dataclasses.replace(self, learner=learner, id_prefix=prefix, secrets=secrets)
 
     def credentials(self, user: str) -> str | None:
@@ -332,6 +330,8 @@ def prepare_security(s: UpSettings) -> None:
     from services.lab.credentials import make_secrets
     from services.router import warn_insecure
 
+    if s.secrets is None and s.connect is not None and not s.insecure:
+        raise CredentialsError("--connect joins a secured run: give --secrets DIR (the bundle `lfi credentials --bundle` made for this host) or --insecure")
     if s.secrets is None:
         warn_insecure(s.endpoint)
         return

@@ -45,8 +45,8 @@ def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
     assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
-    assert learner.keys() - experiment.keys() == {"schedule", "min-actors", "phase-timeout", "publish-every", "connect", "listen", "zenoh-mode", "zenoh-config"}
-    assert up.keys() - experiment.keys() == {"actors", "schedule", "phase-timeout", "publish-every", "port", "viewer", "connect", "id-prefix"}
+    assert learner.keys() - experiment.keys() == {"schedule", "min-actors", "phase-timeout", "publish-every", "connect", "listen", "zenoh-mode", "zenoh-config", "credentials"}
+    assert up.keys() - experiment.keys() == {"actors", "schedule", "phase-timeout", "publish-every", "port", "viewer", "connect", "id-prefix", "secrets", "insecure"}
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 
@@ -107,8 +107,16 @@ def test_the_default_plan_is_a_whole_cluster_with_actors_car_0_and_car_1_seeded_
     services = plan(s)
     assert [p.name for p in services] == ["router", "learner", "overseer", "monitor", "actor-0", "actor-1"]
     by_name = {p.name: p for p in services}
-    assert by_name["router"].args == ("router", "--listen", "tcp/127.0.0.1:7447") and by_name["router"].token is None
+    assert by_name["router"].args == ("router", "--listen", "tcp/127.0.0.1:7447", "--secrets", "runs/r1/secrets") and by_name["router"].token is None
     assert by_name["learner"].args == ("learner", "--config", "runs/r1/config.toml", "--run", "r1", "--connect", "tcp/127.0.0.1:7447")
+    # each service logs in as its own user (the learner by its config file's bus.credentials)
+    assert learner_settings(s).bus.credentials == "runs/r1/secrets/users/learner.json"
+    assert [flag(by_name[n].args, "--credentials") for n in ("overseer", "monitor", "actor-0", "actor-1")] == [
+        f"runs/r1/secrets/users/{user}.json" for user in ("overseer", "monitor", "car-0", "car-1")
+    ]
+    insecure = plan(UpSettings(learner=LearnerServiceSettings(experiment=ExperimentSettings(run="r1"))).resolved().__class__(
+        learner=s.learner, insecure=True).resolved())  # fmt: skip
+    assert insecure[0].args[-1] == "--insecure" and not any("--credentials" in p.args for p in insecure)
     assert flag(by_name["overseer"].args, "--profile") == "car" and flag(by_name["overseer"].args, "--delay") == "0.5"
     assert [(p.token, flag(p.args, "--seed")) for p in services[4:]] == [(("actor", "car-0"), "0"), (("actor", "car-1"), "1")]
     assert all(flag(p.args, "--connect") == "tcp/127.0.0.1:7447" for p in services[1:])
