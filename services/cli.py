@@ -13,6 +13,7 @@ from services.lab.bench import bench_command
 from services.lab.cli import experiment_command, rollout_command
 from services.lab.credentials import CredentialsSettings, credentials_command
 from services.lab.sweep_cli import report_command, sweep_command
+from services.lab.two_hosts import TwoHostSettings, two_hosts_command
 from services.lab.up import UpSettings, up_command
 from services.learner.cli import export_command, learner_command
 from services.monitor.cli import monitor_command
@@ -37,6 +38,7 @@ app.command("monitor")(monitor_command)
 app.command("bench")(bench_command)
 app.command("up")(settings_command(UpSettings)(up_command))
 app.command("credentials")(settings_command(CredentialsSettings, config=False)(credentials_command))
+app.command("two-hosts")(settings_command(TwoHostSettings, config=False)(two_hosts_command))
 app.command("export")(export_command)
 
 
