@@ -44,8 +44,8 @@ class RouterThread:
     Without ``secrets`` it has no security (unit tests of one service); with a run's
     secrets folder (`services.lab.credentials.make_secrets`) it is a secured router of that run."""
 
-    def __init__(self, port: int | None = None, secrets: Path | None = None):
-        self.secrets = secrets
+    def __init__(self, port: int | None = None, secrets: Path | None = None, listen: list[str] | None = None):
+        self.secrets, self.listen = secrets, list(listen or [])
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self._stop = threading.Event()
@@ -55,7 +55,7 @@ class RouterThread:
 
     def _run(self) -> None:
         try:
-            run_router([self.endpoint], DEFAULT_CONFIG, self._stop, ready=self._ready, secrets=self.secrets)
+            run_router([self.endpoint, *self.listen], DEFAULT_CONFIG, self._stop, ready=self._ready, secrets=self.secrets)
         except BaseException as e:  # reported by __enter__ instead of vanishing with the thread
             self._error = e
             self._ready.set()

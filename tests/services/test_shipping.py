@@ -347,3 +347,16 @@ def test_one_shipper_per_spool(actor_session, tmp_path):
     with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False), pytest.raises(SpoolError):
         SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False)
     SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False).close()  # released by close
+
+
+def test_a_segment_of_another_actor_on_this_actors_key_is_refused_and_not_stored(actor_session, learner_session, tmp_path):
+    """The ACL lets each actor query only its own ingest key; what the key cannot say, the learner checks: the sender."""
+    with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
+        querier = actor_session.declare_querier(keys.learner_ingest(RUN, ACTOR), timeout=5)
+        assert wait_until(lambda: querier.matching_status.matching, timeout=5)
+        other = factories.make_segment(1, actor="car-1")
+        replies = list(querier.get(payload=encode_segment(other)))
+        assert [r.err.payload.to_bytes().decode() for r in replies if r.err is not None] == ["refused: a segment of actor 'car-1' on the key of 'car-0'"]
+        assert learner.server.counters.rejected == 1 and learner.server.counters.stored == 0
+    with pytest.raises(ValueError, match="shipper of 'car-0' given a segment of 'car-1'"), SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False) as shipper:
+        shipper.ship(other)

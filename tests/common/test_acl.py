@@ -1,0 +1,145 @@
+"""A secured router of one run (services/router.py with the secrets of services/lab/credentials.py): each role
+does its job and no other's; credentials are kept owner-only; links off the host are TLS, checked against
+the run's CA. Real sessions on loopback; the whole attack on a real run is tests/test_outsider.py."""
+
+import json
+import threading
+
+import pytest
+import zenoh
+
+from common import keys
+from common.bus import BusUnreachable, ZenohOptions, open_session, put_reliable
+from common.credentials import Credentials, CredentialsError, Secrets
+from services.lab.credentials import make_secrets, write_bundle
+from services.router import secure_config
+from zenoh_helpers import RouterThread, free_port, wait_until
+
+RUN = "r1"
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory):
+    secrets = make_secrets(RUN, tmp_path_factory.mktemp("run") / "secrets", ["car-0", "car-1"])
+    with RouterThread(secrets=secrets.root) as router:
+        yield router
+
+
+def collect(session: zenoh.Session, key: str) -> list[str]:
+    got: list[str] = []
+    session.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes().decode()))
+    return got
+
+
+def test_each_role_is_heard_on_its_own_keys_and_nowhere_else(secured):
+    o = secured.client_options
+    with (
+        open_session(o("car-0")) as car,
+        open_session(o("overseer")) as overseer,
+        open_session(o("learner")) as learner,
+        open_session(o("monitor")) as mon,
+        open_session(o("monitor")) as witness,
+    ):
+        to_car, to_overseer, seen = collect(car, keys.overseer_command(RUN, "car-0")), collect(overseer, keys.all_actor_states(RUN)), collect(witness, f"lfi/{RUN}/**")
+        weights = collect(car, keys.learner_weights(RUN))
+        threading.Event().wait(0.3)  # the subscriptions reach the router
+        for session, key, text in [
+            (car, keys.actor_state(RUN, "car-0"), "state"),
+            (car, keys.actor_state(RUN, "car-1"), "forged state"),
+            (overseer, keys.overseer_command(RUN, "car-0"), "verdict"),
+            (mon, keys.overseer_command(RUN, "car-0"), "forged verdict"),
+            (learner, keys.learner_weights(RUN), "weights"),
+            (overseer, keys.learner_weights(RUN), "forged weights"),
+        ]:
+            put_reliable(session, key, text.encode())
+        assert wait_until(lambda: len(seen) >= 3, timeout=5)
+        assert wait_until(lambda: "verdict" in to_car and "weights" in weights, timeout=5)
+        threading.Event().wait(0.3)
+        # a session hears its own puts locally; what crossed the router is what the others got
+        assert to_overseer == ["state"] and sorted(seen) == ["state", "verdict", "weights"]
+        assert "forged verdict" not in to_car and "forged weights" not in weights
+
+
+def test_only_the_learner_serves_ingest_and_an_actor_queries_only_its_own_key(secured):
+    o = secured.client_options
+    taken = []
+    with open_session(o("learner")) as learner, open_session(o("car-0")) as car, open_session(o("car-1")) as thief, open_session(o("car-1")) as asker:
+        learner.declare_queryable(keys.all_learner_ingest(RUN), lambda q: q.reply(q.key_expr, b"ack"))
+        thief.declare_queryable(keys.learner_ingest(RUN, "car-0"), lambda q: (taken.append(1), q.reply(q.key_expr, b"forged ack")))
+        querier = car.declare_querier(keys.learner_ingest(RUN, "car-0"), timeout=2)
+        assert wait_until(lambda: querier.matching_status.matching, timeout=5)  # told of the learner's queryable
+        answers = [r.ok.payload.to_bytes() for r in querier.get(payload=b"segment") if r.ok is not None]
+        stolen = [r for r in asker.get(keys.learner_ingest(RUN, "car-0"), payload=b"segment", timeout=1) if r.ok is not None]
+    assert answers == [b"ack"] and taken == [] and stolen == []
+
+
+def test_a_forged_liveliness_token_is_seen_by_no_one(secured):
+    o = secured.client_options
+    with open_session(o("learner")) as learner, open_session(o("car-0")) as car:
+        events: list[str] = []
+        learner.liveliness().declare_subscriber(f"lfi/{RUN}/alive/**", lambda s: events.append(str(s.key_expr)), history=True)
+        car.liveliness().declare_token(keys.alive(RUN, "actor", "car-0"))
+        car.liveliness().declare_token(keys.alive(RUN, "actor", "car-9"))
+        car.liveliness().declare_token(keys.alive(RUN, "learner", "main"))
+        assert wait_until(lambda: events, timeout=5)
+        threading.Event().wait(0.5)
+    assert set(events) == {keys.alive(RUN, "actor", "car-0")}
+
+
+def test_no_credentials_a_wrong_password_or_a_readable_file_get_no_session(secured, tmp_path):
+    with pytest.raises(BusUnreachable, match="without credentials"):
+        open_session(secured.client_options()).__enter__()
+    real = Credentials.load(Secrets(secured.secrets).credentials_file("car-0"))
+    wrong = tmp_path / "wrong.json"
+    Credentials(real.run, real.user, real.role, "guessed", real.ca).dump(wrong)
+    with pytest.raises(BusUnreachable, match="with this --credentials file"):
+        open_session(secured.client_options(credentials=str(wrong))).__enter__()
+    wrong.chmod(0o644)
+    with pytest.raises(CredentialsError, match=r"may be read by others \(mode 0644\)"):
+        open_session(secured.client_options(credentials=str(wrong))).__enter__()
+
+
+def test_the_secrets_are_owner_only_and_a_bundle_holds_no_more_than_its_host_needs(tmp_path):
+    s = make_secrets(RUN, tmp_path / "secrets", ["car-0"])
+    modes = {p.relative_to(s.root).as_posix(): p.stat().st_mode & 0o777 for p in [s.root, *s.root.rglob("*")]}
+    assert all(mode == (0o700 if (s.root / name).is_dir() else 0o600) for name, mode in modes.items()), modes
+    again = make_secrets(RUN, s.root, ["car-0", "truck-1"])  # completes, keeps what exists
+    assert Credentials.load(again.credentials_file("car-0")) == Credentials.load(s.credentials_file("car-0"))
+    assert set(again.users()) == {"learner", "overseer", "monitor", "estop", "router", "car-0", "truck-1"}
+    assert "truck-1:" in again.dictionary.read_text()
+    bundle = Secrets(write_bundle(again, "host-b", ["truck-1"]))
+    assert set(bundle.users()) == {"router", "monitor", "truck-1"} and not bundle.ca_key.exists() and not bundle.router_key.exists()
+    assert [line.split(":")[0] for line in bundle.dictionary.read_text().splitlines()] == ["monitor", "router", "truck-1"]
+    with pytest.raises(CredentialsError, match="run 'r1', not 'r2'"):
+        make_secrets("r2", s.root)
+    with pytest.raises(ValueError, match="role's name"):
+        make_secrets(RUN, s.root, ["learner"])
+
+
+def test_a_secured_router_refuses_plain_links_off_the_host(tmp_path):
+    s = make_secrets(RUN, tmp_path / "secrets")
+    for endpoints, ok in [(["tcp/127.0.0.1:7447", "tls/0.0.0.0:7448"], True), (["tcp/0.0.0.0:7447"], False), (["udp/10.0.0.2:7447"], False)]:
+        conf = zenoh.Config()
+        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+        if ok:
+            secure_config(conf, s)
+            assert json.loads(conf.get_json("transport/link/tls/listen_certificate")) == str(s.router_cert.resolve())
+        else:
+            with pytest.raises(CredentialsError, match="in clear off this host"):
+                secure_config(conf, s)
+
+
+def test_tls_links_are_checked_against_the_runs_ca(tmp_path):
+    s = make_secrets(RUN, tmp_path / "secrets")
+    other = make_secrets("other", tmp_path / "other")
+    tls = f"tls/127.0.0.1:{free_port()}"
+    with RouterThread(secrets=s.root, listen=[tls]) as router:
+        with open_session(ZenohOptions(connect=[tls], gossip=False, credentials=str(s.credentials_file("monitor")))) as session:
+            assert session.info.routers_zid()
+        # the same user and password, but another run's CA: the router's certificate is not trusted
+        mine = Credentials.load(s.credentials_file("monitor"))
+        foreign = tmp_path / "foreign.json"
+        Credentials(mine.run, mine.user, mine.role, mine.password, Credentials.load(other.credentials_file("monitor")).ca).dump(foreign)
+        with pytest.raises(BusUnreachable):
+            open_session(ZenohOptions(connect=[tls], gossip=False, credentials=str(foreign))).__enter__()
+        assert router.endpoint.startswith("tcp/127.0.0.1:")
