@@ -111,7 +111,7 @@ class BusSettings:
     zenoh_config: str | None = None
     """A Zenoh JSON5 config file loaded first; the options above override what it sets."""
     credentials: str | None = None
-    """Credentials file to log in with (lfi credentials makes them; lfi up hands each service its own); none: unauthenticated, which only an --insecure router lets in."""
+    """Credentials file to log in with (lfi credentials makes them; lfi up hands each service its own); none: only an --insecure router lets it in."""
 
     def options(self) -> ZenohOptions:
         return zenoh_options(self.connect, self.listen, self.mode.value if self.mode else None, self.zenoh_config, self.credentials)

@@ -162,7 +162,7 @@ class RouterSettings:
     connect: list[str] = field(default_factory=list)
     """Another host's router to mesh with, e.g. tls/10.0.0.2:7448 (repeatable)."""
     secrets: str | None = None
-    """The run's secrets folder (lfi credentials makes it; lfi up for its own router), or the bundle handed to this host: users, access-control list, CA, certificate."""
+    """The run's secrets folder (lfi credentials makes it; lfi up its own), or the bundle handed to this host: users, access-control list, CA, certificate."""
     insecure: bool = False
     """No authentication, no access control, no encryption: anyone who reaches the router can steer the run. Only for tests on a machine of your own."""
 
@@ -181,7 +181,9 @@ def router_command(settings: RouterSettings) -> None:
     if settings.insecure:
         warn_insecure(", ".join(settings.listen) or DEFAULT_LISTEN)
     try:
-        run_router(listen=settings.listen, config_file=settings.zenoh_config, connect=settings.connect, secrets=Path(settings.secrets) if settings.secrets else None)
+        run_router(
+            listen=settings.listen, config_file=settings.zenoh_config, connect=settings.connect, secrets=Path(settings.secrets) if settings.secrets else None
+        )
     except CredentialsError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

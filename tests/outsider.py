@@ -77,7 +77,16 @@ def forged_segment(actor_id: str, claimed: str | None = None, n: int = 5, stack:
         "sim_time": array(np.arange(n) * 0.2),
         "distance": array(np.arange(n) * 2.0),
     }
-    wire = {"v": 1, "kind": "segment", **fields, "segment_id": f"{who}/{FORGED_EPISODE}/0", "actor_id": who, "mode": "lbb", "episode": FORGED_EPISODE, "stack": stack}
+    wire = {
+        "v": 1,
+        "kind": "segment",
+        **fields,
+        "segment_id": f"{who}/{FORGED_EPISODE}/0",
+        "actor_id": who,
+        "mode": "lbb",
+        "episode": FORGED_EPISODE,
+        "stack": stack,
+    }
     return msgpack.packb(wire)
 
 
@@ -179,7 +188,12 @@ class Attack:
         real_weights = self.witness.seen(self.key("learner", "weights"))
         if weights and real_weights is not None:
             self.put(session, "weights", self.key("learner", "weights"), altered(real_weights, version=FORGED_VERSION))
-        self.put(session, "metrics", self.key("learner", "main", "metrics"), msgpack.packb({"v": 1, "kind": "metrics", "role": "learner", "id": "main", "values": {}}))
+        self.put(
+            session,
+            "metrics",
+            self.key("learner", "main", "metrics"),
+            msgpack.packb({"v": 1, "kind": "metrics", "role": "learner", "id": "main", "values": {}}),
+        )
         for what, replies in asked:
             self.replies[what] += sum(reply.ok is not None for reply in replies)
 
@@ -196,7 +210,8 @@ class Attack:
 
 
 def main(spec: dict) -> dict:
-    """Spec: endpoint, run, seconds (at most; it stops once every forgery was tried 10 times), victim (an actor id), witness (the monitor's credentials file), thieves
+    """Spec: endpoint, run, seconds (at most; it stops once every forgery was tried 10 times), victim (an actor id),
+    witness (the monitor's credentials file), thieves
     (credentials files: an actor's first, whose id the forgeries speak for, then others; e-stops are not forged with
     the e-stop role's own, which may send them)."""
     endpoint, run, deadline = spec["endpoint"], spec["run"], time.monotonic() + spec["seconds"]

@@ -25,4 +25,4 @@ def test_a_secured_run_over_a_slow_lossy_link_stores_every_segment_exactly_once(
     if outcome.packets is not None:  # the wire counts what it dropped: the loss was real
         assert outcome.packets[1] > 0 and 0.002 < outcome.packets[1] / (outcome.packets[0] + outcome.packets[1]) < 0.05
     logs = (tmp_path / "2h" / "b" / "logs" / "router.log").read_text()
-    assert f"tls/10.77.0.1:7448" in logs  # host B's router reached host A's over TLS
+    assert "tls/10.77.0.1:7448" in logs  # host B's router reached host A's over TLS

@@ -12,7 +12,6 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-
 from pathlib import Path
 
 from common.bus import ZenohOptions

@@ -128,7 +128,7 @@ def _make_router_cert(s: Secrets, run: str, tls_names: list[str] | tuple[str, ..
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(_key_usage(cert_sign=False), critical=True)
         .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-        .sign(ca_key, hashes.SHA256())  # type: ignore[arg-type]  # an EC key: ours
+        .sign(ca_key, hashes.SHA256())
     )
     write_private(s.router_key, _pem_key(key))
     write_private(s.router_cert, _pem_cert(cert))

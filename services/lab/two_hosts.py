@@ -274,8 +274,9 @@ def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
     try:
         a, b = host
         login = {u: ("--credentials", str(secrets.credentials_file(u))) for u in ("learner", "overseer")}
-        budget = ("--scenario", "racetrack", "--iterations", str(s.iterations), "--minutes-per-iteration", str(s.minutes_per_iteration))
-        budget += ("--bc-minutes", str(s.minutes_per_iteration), "--bc-steps", "4", "--train-steps", "3")
+        minutes = str(s.minutes_per_iteration)
+        budget = ["--scenario", "racetrack", "--iterations", str(s.iterations), "--minutes-per-iteration", minutes, "--bc-minutes", minutes]
+        budget += ["--bc-steps", "4", "--train-steps", "3"]
         a.start("router", "router", "--secrets", str(secrets.root), "--listen", LOCAL, "--listen", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
         b.start("router", "router", "--secrets", str(bundle), "--listen", LOCAL, "--connect", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
         common = ("--run", run, "--connect", LOCAL)

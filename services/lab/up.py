@@ -43,9 +43,9 @@ from typing import TYPE_CHECKING
 import typer
 
 from common import keys
-from common.backends import BackendName, SimulatorName
-from common.acl import MONITOR, OVERSEER
 from common.acl import LEARNER as LEARNER_USER
+from common.acl import MONITOR, OVERSEER
+from common.backends import BackendName, SimulatorName
 from common.bus import BusSettings
 from common.credentials import SECRETS_NAME, Secrets
 from common.settings import CONFIG_NAME, dump, without

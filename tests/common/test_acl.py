@@ -40,7 +40,11 @@ def test_each_role_is_heard_on_its_own_keys_and_nowhere_else(secured):
         open_session(o("monitor")) as mon,
         open_session(o("monitor")) as witness,
     ):
-        to_car, to_overseer, seen = collect(car, keys.overseer_command(RUN, "car-0")), collect(overseer, keys.all_actor_states(RUN)), collect(witness, f"lfi/{RUN}/**")
+        to_car, to_overseer, seen = (
+            collect(car, keys.overseer_command(RUN, "car-0")),
+            collect(overseer, keys.all_actor_states(RUN)),
+            collect(witness, f"lfi/{RUN}/**"),
+        )
         weights = collect(car, keys.learner_weights(RUN))
         threading.Event().wait(0.3)  # the subscriptions reach the router
         for session, key, text in [

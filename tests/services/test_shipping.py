@@ -13,10 +13,10 @@ import threading
 import pytest
 import zenoh
 
+import factories
 from common import keys
 from common.bus import open_session
 from common.codec import CodecError, encode_ack, encode_segment
-import factories
 from factories import log_records, record_offsets
 from services.actor.shipper import SPOOL_SUFFIX, SegmentShipper, ShipperSettings, SpoolError, spool_name
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
@@ -358,5 +358,8 @@ def test_a_segment_of_another_actor_on_this_actors_key_is_refused_and_not_stored
         replies = list(querier.get(payload=encode_segment(other)))
         assert [r.err.payload.to_bytes().decode() for r in replies if r.err is not None] == ["refused: a segment of actor 'car-1' on the key of 'car-0'"]
         assert learner.server.counters.rejected == 1 and learner.server.counters.stored == 0
-    with pytest.raises(ValueError, match="shipper of 'car-0' given a segment of 'car-1'"), SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False) as shipper:
+    with (
+        pytest.raises(ValueError, match="shipper of 'car-0' given a segment of 'car-1'"),
+        SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False) as shipper,
+    ):
         shipper.ship(other)
