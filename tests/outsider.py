@@ -184,7 +184,7 @@ class Attack:
                     asked.append(("report", session.get(self.key("learner", "report", target), payload=forged_report(claimed, 0, "drive"), timeout=1.0)))
         schedule = self.witness.seen(self.key("learner", "schedule"))
         if schedule is not None:
-            self.put(session, "schedule", self.key("learner", "schedule"), altered(schedule, phase="done"))
+            self.put(session, "schedule", self.key("learner", "schedule"), altered(schedule, phase="done", iteration=FORGED_EPISODE))
         real_weights = self.witness.seen(self.key("learner", "weights"))
         if weights and real_weights is not None:
             self.put(session, "weights", self.key("learner", "weights"), altered(real_weights, version=FORGED_VERSION))
@@ -213,13 +213,17 @@ def main(spec: dict) -> dict:
     """Spec: endpoint, run, seconds (at most; it stops once every forgery was tried 10 times), victim (an actor id),
     witness (the monitor's credentials file), thieves
     (credentials files: an actor's first, whose id the forgeries speak for, then others; e-stops are not forged with
-    the e-stop role's own, which may send them)."""
+    the e-stop role's own, which may send them); or anonymous (true: no credentials, against an open bus) and me
+    (the actor id to speak for)."""
     endpoint, run, deadline = spec["endpoint"], spec["run"], time.monotonic() + spec["seconds"]
     out: dict = {"opened_without_credentials": try_open(config(endpoint)), "opened_with_made_up_user": try_open(config(endpoint, "car-0", "guessed"))}
-    thieves = [stolen(path) for path in spec["thieves"]]
-    with zenoh.open(config(endpoint, *stolen(spec["witness"])[:2])) as watcher:
+    # An open bus ("anonymous"): no credentials at all, an actor's id taken by name.
+    anonymous = [(None, None, "actor")] if spec.get("anonymous") else None
+    thieves = anonymous or [stolen(path) for path in spec["thieves"]]
+    me = spec.get("me") or thieves[0][0]
+    with zenoh.open(config(endpoint, *(anonymous[0][:2] if anonymous else stolen(spec["witness"])[:2]))) as watcher:
         witness = Witness(watcher, run)
-        attack = Attack(run, thieves[0][0], spec["victim"], witness)
+        attack = Attack(run, me, spec["victim"], witness)
         sessions = [(zenoh.open(config(endpoint, user, password)), role) for user, password, role in thieves]
         # The takeovers on sessions of their own: a session answers its own queries locally, which would count
         # the attacker's replies to itself.

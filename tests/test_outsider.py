@@ -7,7 +7,8 @@ e-stops, the schedule, weights at version 2^62, the learner's metrics, segments 
 reports for and as the other car, a second queryable on the learner's ingest and report
 keys, and liveliness tokens that would hold the sync barrier. Each is counted, and so is
 what a witness with the monitor's rights saw delivered; the run must then end as it would
-have, with nothing forged in its data set or its metrics.
+have, with nothing forged in its data set or its metrics. The control: the same attack on
+an `--insecure` run, with no credentials at all, gets every kind through.
 """
 
 import json
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import outsider
-from common.codec import decode_estop, decode_report, decode_segment, decode_verdict, encode_verdict
+from common.codec import ScheduleMessage, decode_estop, decode_report, decode_schedule, decode_segment, decode_verdict, encode_schedule, encode_verdict
 from common.credentials import Secrets
 from common.driving import Verdict
 from services.learner.dataset import SegmentStore
@@ -38,14 +39,16 @@ def test_the_outsiders_forgeries_are_valid_messages():
     assert segment.actor_id == "car-1" and np.allclose(segment.label[:, 0], outsider.FORGED_STEER)
     assert decode_report(outsider.forged_report("car-1", 0, "drive")).metrics["distance_without_intervention"] == 199_998.0
     assert decode_estop(outsider.forged_estop("car-1")).actor_id == "car-1"
+    real_schedule = encode_schedule(ScheduleMessage(0, "drive", 0, 1.0, "lbb", 3, 5, 5, 100))
+    assert decode_schedule(outsider.altered(real_schedule, phase="done", iteration=outsider.FORGED_EPISODE)).phase == "done"
     real = encode_verdict("car-1", Verdict(episode=3, step=40, takeover=False, danger=False, action=None))
     _, verdict = decode_verdict(outsider.altered(real, takeover=True, action=[outsider.FORGED_STEER, 0.0]))
     assert verdict.takeover and np.isclose(verdict.action[0], outsider.FORGED_STEER)
 
 
-def start_up(tmp_path: Path, port: int) -> tuple[subprocess.Popen, list[str], threading.Event]:
+def start_up(tmp_path: Path, port: int, *extra: str) -> tuple[subprocess.Popen, list[str], threading.Event]:
     env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
-    args = ["bash", str(ROOT / "deploy" / "up.sh"), "--runs-dir", str(tmp_path), "--port", str(port), "--run", "out", *BUDGET]
+    args = ["bash", str(ROOT / "deploy" / "up.sh"), "--runs-dir", str(tmp_path), "--port", str(port), "--run", "out", *BUDGET, *extra]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
     lines: list[str] = []
     on_bus = threading.Event()
@@ -61,29 +64,43 @@ def start_up(tmp_path: Path, port: int) -> tuple[subprocess.Popen, list[str], th
     return p, lines, on_bus
 
 
+def attack(tmp_path: Path, spec: dict) -> dict:
+    """Run tests/outsider.py (a process of its own, no lfi code) with ``spec``; its counts."""
+    (tmp_path / "spec.json").write_text(json.dumps({"run": "out", "seconds": 40, "victim": "car-1", **spec}))
+    done = subprocess.run([sys.executable, str(ROOT / "tests" / "outsider.py"), str(tmp_path / "spec.json")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    counts = json.loads(done.stdout)
+    print("outsider counts:", json.dumps(counts))
+    return counts
+
+
+def test_on_an_insecure_bus_the_same_attack_gets_through(tmp_path):
+    """The control: `--insecure`, the attacker needs no credentials at all, and every kind of forgery is delivered."""
+    port = free_port()
+    p, lines, on_bus = start_up(tmp_path, port, "--insecure")
+    try:
+        assert on_bus.wait(180) and p.poll() is None, "".join(lines)[-3000:]
+        counts = attack(tmp_path, {"endpoint": f"tcp/127.0.0.1:{port}", "anonymous": True, "me": "car-0"})
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)  # the run is wrecked: forged e-stops ended its actors
+    assert counts["opened_without_credentials"] == 1
+    assert all(n > 0 for n in counts["delivered"].values()), counts["delivered"]
+    assert counts["replies"]["ingest"] > 0 and counts["replies"]["report"] > 0
+    assert {"lfi/out/alive/actor/car-9", "lfi/out/alive/learner/forged"} <= set(counts["forged_tokens_seen"])
+
+
 def test_an_outsider_steers_nothing_in_a_secured_run(tmp_path):
     port = free_port()
     p, lines, on_bus = start_up(tmp_path, port)
     try:
         assert on_bus.wait(180) and p.poll() is None, "".join(lines)[-3000:]
         users = Secrets(tmp_path / "out" / "secrets")
-        spec = {
-            "endpoint": f"tcp/127.0.0.1:{port}",
-            "run": "out",
-            "seconds": 40,
-            "victim": "car-1",
-            "witness": str(users.credentials_file("monitor")),
-            "thieves": [str(users.credentials_file(u)) for u in ("car-0", "monitor", "estop")],
-        }
-        (tmp_path / "spec.json").write_text(json.dumps(spec))
-        attack = subprocess.run([sys.executable, str(ROOT / "tests" / "outsider.py"), str(tmp_path / "spec.json")], capture_output=True, text=True, timeout=120)
-        assert attack.returncode == 0, attack.stderr[-3000:]
-        counts = json.loads(attack.stdout)
+        thieves = [str(users.credentials_file(u)) for u in ("car-0", "monitor", "estop")]
+        counts = attack(tmp_path, {"endpoint": f"tcp/127.0.0.1:{port}", "witness": str(users.credentials_file("monitor")), "thieves": thieves})
         assert p.wait(240) == 0, "".join(lines)[-3000:]
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
-    print("outsider counts:", json.dumps(counts))
     assert counts["opened_without_credentials"] == 0 and counts["opened_with_made_up_user"] == 0
     forged = counts["forged"]
     assert forged["weights"] == 3 and all(n >= 10 for n in forged.values() if n != forged["weights"]), forged

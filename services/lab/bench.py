@@ -113,6 +113,7 @@ def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = Fa
     from common.bus import ZenohOptions
     from common.codec import CodecError, decode_metrics
     from services.lab.cluster import Cluster
+    from services.lab.credentials import make_secrets
 
     drives: dict[str, dict] = {}
 
@@ -125,22 +126,28 @@ def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = Fa
         if m.role == "actor" and (v.get("iteration"), v.get("phase"), v.get("drive/done")) == (0, "drive", 1):
             drives[m.id] = v
 
+    ids = [f"car-{i}" for i in range(actors)]
     with tempfile.TemporaryDirectory() as d, Cluster("bench", Path(d) / "logs", cwd=ROOT) as c:
         endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        c.start("router", "router", "--listen", endpoint, stop_last=True)
-        c.join(ZenohOptions(connect=[endpoint]), router="router").declare_subscriber(keys.all_metrics("bench"), on_metrics)
+        secrets = make_secrets("bench", Path(d) / "secrets", ids)  # the bus as a run has it: secured
+
+        def login(user: str) -> list[str]:
+            return ["--credentials", str(secrets.credentials_file(user))]
+
+        c.start("router", "router", "--listen", endpoint, "--secrets", str(secrets.root), stop_last=True)
+        joined = c.join(ZenohOptions(connect=[endpoint], credentials=login("monitor")[1]), router="router")
+        joined.declare_subscriber(keys.all_metrics("bench"), on_metrics)
         common = ["--run", "bench", "--connect", endpoint]
         c.start(
             "learner", "learner", *common, "--runs-dir", d, "--scenario", scenario, "--iterations", "1",
             "--minutes-per-iteration", str(minutes), "--bc-minutes", "0.05", "--bc-steps", "1",
-            "--min-actors", str(actors), "--threads", "1",
+            "--min-actors", str(actors), "--threads", "1", *login("learner"),
         )  # fmt: skip
-        c.start("overseer", "overseer", *common)
+        c.start("overseer", "overseer", *common, *login("overseer"))
         if monitor:
-            c.start("monitor", "monitor", *common, "--runs-dir", d)
-        ids = [f"car-{i}" for i in range(actors)]
+            c.start("monitor", "monitor", *common, "--runs-dir", d, *login("monitor"))
         for i, ident in enumerate(ids):
-            c.start(f"actor-{i}", "actor", *common, "--runs-dir", d, "--id", ident, "--seed", str(i), "--scenario", scenario)
+            c.start(f"actor-{i}", "actor", *common, *login(ident), "--runs-dir", d, "--id", ident, "--seed", str(i), "--scenario", scenario)
         if c.wait("learner", 600) != 0:
             raise c.died("learner")
         deadline = time.monotonic() + 10  # each actor put its drive before its report, so it is on its way

@@ -10,8 +10,8 @@ log. `close` (or leaving the ``with`` block) stops every process it started, and
 those: TERM to all at once, then KILL for any still running after the grace period::
 
     with Cluster("r1", Path("runs/r1/logs")) as c:
-        c.start("router", "router", "--listen", "tcp/127.0.0.1:7447")
-        c.join(ZenohOptions(connect=["tcp/127.0.0.1:7447"]), router="router")
+        c.start("router", "router", "--listen", "tcp/127.0.0.1:7447", "--secrets", "runs/r1/secrets")
+        c.join(ZenohOptions(connect=["tcp/127.0.0.1:7447"], credentials="runs/r1/secrets/users/monitor.json"), router="router")
         c.start("learner", "learner", "--run", "r1", ..., token=("learner", "main"))
         c.wait_on_bus(["learner"], timeout=120)
         while not c.exited(): ...
