@@ -152,6 +152,7 @@ class Attack:
         self.forged: dict[str, set[bytes]] = {k: set() for k in ("verdict", "state", "weights", "schedule", "estop", "metrics")}
         self.sent = dict.fromkeys(self.forged, 0)
         self.replies = {"ingest": 0, "report": 0}
+        self.asked = {"ingest": 0, "report": 0}
         self.queries_taken = 0
 
     def tried_all(self, thieves: int, times: int = 10) -> bool:
@@ -195,6 +196,7 @@ class Attack:
             msgpack.packb({"v": 1, "kind": "metrics", "role": "learner", "id": "main", "values": {}}),
         )
         for what, replies in asked:
+            self.asked[what] += 1
             self.replies[what] += sum(reply.ok is not None for reply in replies)
 
     def take_over(self, session: zenoh.Session) -> list:
@@ -248,6 +250,7 @@ def main(spec: dict) -> dict:
                 s.close()
     out["forged"] = attack.sent
     out["delivered"] = {k: witness.count(v) for k, v in attack.forged.items()}
+    out["asked"] = attack.asked
     out["replies"] = attack.replies
     out["queries_taken"] = attack.queries_taken
     out["forged_tokens_seen"] = sorted(t for t in witness.tokens if "forged" in t or "car-9" in t)

@@ -84,7 +84,10 @@ def test_on_an_insecure_bus_the_same_attack_gets_through(tmp_path):
     finally:
         os.killpg(p.pid, signal.SIGKILL)  # the run is wrecked: forged e-stops ended its actors
     assert counts["opened_without_credentials"] == 1
-    assert all(n > 0 for n in counts["delivered"].values()), counts["delivered"]
+    # everything forged got through (weights only if the run lived to publish some before the forged e-stops)
+    forged, delivered = counts["forged"], counts["delivered"]
+    assert all(forged[k] > 0 for k in ("verdict", "state", "estop", "schedule", "metrics")), forged
+    assert delivered == forged
     assert counts["replies"]["ingest"] > 0 and counts["replies"]["report"] > 0
     assert {"lfi/out/alive/actor/car-9", "lfi/out/alive/learner/forged"} <= set(counts["forged_tokens_seen"])
 
