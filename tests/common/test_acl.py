@@ -82,11 +82,10 @@ def test_a_forged_liveliness_token_is_seen_by_no_one(secured):
     with open_session(o("learner")) as learner, open_session(o("car-0")) as car:
         events: list[str] = []
         learner.liveliness().declare_subscriber(f"lfi/{RUN}/alive/**", lambda s: events.append(str(s.key_expr)), history=True)
-        car.liveliness().declare_token(keys.alive(RUN, "actor", "car-0"))
-        car.liveliness().declare_token(keys.alive(RUN, "actor", "car-9"))
-        car.liveliness().declare_token(keys.alive(RUN, "learner", "main"))
+        held = [car.liveliness().declare_token(keys.alive(RUN, role, ident)) for role, ident in (("actor", "car-0"), ("actor", "car-9"), ("learner", "main"))]
         assert wait_until(lambda: events, timeout=5)
         threading.Event().wait(0.5)
+        del held
     assert set(events) == {keys.alive(RUN, "actor", "car-0")}
 
 
