@@ -41,22 +41,56 @@ class ExpertSettings:
 
 @dataclass
 class DangerSettings:
-    """The danger judgement p_c: predicted lane departure or a short time-to-collision."""
+    """The danger judgement p_c (services/overseer/danger.py): would the expert, taking
+    over only after the reaction delay, still keep the car in its corridor, clear of the
+    vehicles alongside and short of the car ahead?"""
 
-    horizon_s: float = 0.8
-    """Look this far ahead for a lane departure, s."""
+    horizon_s: float = 1.0
+    """How long the expert's recovery is followed after the takeover, s; the prediction
+    looks the reaction delay plus this far ahead."""
     departure_margin_m: float = 0.0
     """How far the car's centre may pass the corridor's edge before it counts as a departure, m."""
     ttc_s: float = 2.0
     """Danger when time-to-collision with the car ahead is below this, s."""
     min_gap_m: float = 2.0
-    """Danger when the gap to the car ahead is below this, m."""
+    """Danger when the gap to the car ahead is below this, m, now or after braking that starts after the delay."""
     side_margin_m: float = 0.5
     """Danger when the car is predicted to come this close to a vehicle alongside, m."""
+    brake_decel: float = 5.0
+    """Deceleration the expert's braking is counted on, m/s² (highway-env's `WorldSettings.brake_decel`)."""
+    policy_jerk_mps3: float = 3.0
+    """How fast the policy may be assumed to keep changing its steering during the delay, as
+    the rate of change of the lateral acceleration it steers for, m/s³ (both ways are tried;
+    a physical rate, so one value suits the slow racetrack and the fast highway); 0 assumes
+    it holds its current steering. Behaviour-cloned policies change theirs by up to ~0.2 of
+    full lock a step; 3 catches the slow drifts, more flags the expert's own bends."""
+    policy_bend_error: float = 0.5
+    """In a bend the policy may be assumed to miss the steering the bend needs by up to this
+    fraction of it during the delay (both ways are tried: 1 = it may drive straight on, or
+    turn twice as hard); 0 leaves it to `policy_jerk_mps3`."""
+    min_policy_s: float = 0.0
+    """The policy is assumed to keep steering at least this long before the expert's recovery,
+    however short the delay, s (a margin for a vehicle whose recovery is less certain; braking
+    is judged on the delay alone)."""
+    policy_change_s: float = 0.8
+    """How long such an excursion of the policy's steering (`policy_jerk_mps3`,
+    `policy_bend_error`) is assumed to last before it steers as it did, s: the default delay
+    plus the step before danger can be called again. Longer delays are not assumed to bring
+    longer excursions (were they, no state would be safe to hand back at 1.5 s)."""
+    delay_z: float = 1.2816
+    """With a jittered delay, the prediction assumes the delay this many log-sigmas above the
+    median (1.2816: the 90th percentile, so a longer one comes in one takeover in ten)."""
     confirm_steps: int = 2
     """Consecutive dangerous steps before the overseer reacts: one-step glitches of the
     prediction (a yaw rate one step stale where a bend begins) are not a threat. The
     reaction delay still counts from the first of them."""
+
+    def reaction_steps(self, delay: DelaySettings, dt: float) -> int:
+        """Steps the policy still drives after the first dangerous step: the delay (at `delay_z`),
+        or the confirmation if that takes longer."""
+        median = delay.steps * dt if delay.steps is not None else delay.seconds
+        assumed = DelaySettings(seconds=median * math.exp(delay.jitter * self.delay_z))
+        return max(assumed.steps_without_jitter(dt), self.confirm_steps - 1)
 
 
 @dataclass
@@ -75,8 +109,16 @@ class DelaySettings:
         if median < 0:
             raise ValueError("reaction delay must be >= 0")
         delay = median * math.exp(self.jitter * rng.standard_normal()) if self.jitter > 0 else median
-        # Half a step rounds up: a 0.5 s delay at 5 Hz is 3 steps, never early.
-        return int(math.floor(delay / dt + 0.5 + 1e-9))
+        return _whole_steps(delay, dt)
+
+    def steps_without_jitter(self, dt: float) -> int:
+        """The median delay in whole steps (what `sample_steps` draws when there is no jitter)."""
+        return _whole_steps(self.steps * dt if self.steps is not None else self.seconds, dt)
+
+
+def _whole_steps(delay: float, dt: float) -> int:
+    # Half a step rounds up: a 0.5 s delay at 5 Hz is 3 steps, never early.
+    return int(math.floor(delay / dt + 0.5 + 1e-9))
 
 
 @dataclass
@@ -113,13 +155,17 @@ def overseer_profile(name: str) -> OverseerSettings:
     if name == "truck":
         # Sized on the pybullet truck (services/actor/truck_sim.py) at 1.75 m/s under a
         # 0.5 s delay (0.6 s from the first dangerous step to the takeover): the path's
-        # half-width is crossed in about a second, so departures are looked for 1.5 s
-        # ahead; a person ahead may stop, and 0.6 s of reaction plus braking take ~1.4 m,
-        # so the overseer keeps control while the truck is within 1.5 m or 2.5 s of one.
-        # The expert brakes before either (3 s, 1.7 m standstill gap), so it alone is
-        # rarely judged in danger.
+        # half-width is crossed in about a second, so the truck is taken to keep its
+        # steering for 1.5 s before the expert's recovery (followed for 1 s; the recovery
+        # of the pybullet truck is less certain than the model's); a person ahead may stop,
+        # and 0.6 s of reaction plus braking take ~1.4 m, so the overseer keeps control
+        # while the truck is within 1.5 m or 2.5 s of one. The expert brakes before either
+        # (3 s, 1.7 m standstill gap), so it alone is rarely judged in danger. The car's
+        # allowance for a policy changing its steering is sized in metres per second³; at
+        # walking pace it would flag the expert's own driving most of the time, so the
+        # truck's policy is taken to hold its steering.
         return OverseerSettings(
-            danger=DangerSettings(horizon_s=1.5, ttc_s=2.5, min_gap_m=1.5, side_margin_m=0.2),
+            danger=DangerSettings(horizon_s=1.0, min_policy_s=1.5, ttc_s=2.5, min_gap_m=1.5, side_margin_m=0.2, policy_jerk_mps3=0.0, policy_bend_error=0.0),
             expert=ExpertSettings(brake_ttc_s=3.0, brake_headway_s=0.8, brake_gap_m=1.7),
             handback_clearance_m=0.6,
         )

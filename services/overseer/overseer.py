@@ -13,48 +13,15 @@ as it would alone, and a restarted overseer decides a new episode as the old wou
 
 from __future__ import annotations
 
-import math
 import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.driving import Features, Verdict
-from common.oversight import DangerSettings, OverseerSettings
+from common.oversight import OverseerSettings
+from services.overseer.danger import judge_danger
 from services.overseer.expert import Expert
-
-
-def judge_danger(f: Features, s: DangerSettings, dt: float) -> str | None:
-    """p_c: why step `f` is dangerous ("departure", "collision"), or None if it is safe.
-
-    The lane departure is predicted by letting the car keep turning at its current yaw
-    rate while the lane bends at its curvature: the heading error grows at
-    (yaw rate - curvature * speed), and the lateral offset at speed * sin(heading error).
-    """
-    if f.crashed:
-        return "collision"
-    if not f.on_road:
-        return "departure"
-    if f.ttc < s.ttc_s or f.gap < s.min_gap_m:
-        return "collision"
-    lo, hi = f.corridor_lo - s.departure_margin_m, f.corridor_hi + s.departure_margin_m
-    # Lateral room to the vehicles alongside, as offsets the car's centre must stay within.
-    side_lo = f.lateral_offset - (f.clear_left - s.side_margin_m)
-    side_hi = f.lateral_offset + (f.clear_right - s.side_margin_m)
-    lateral, heading_error = f.lateral_offset, f.heading_error
-    drift = f.yaw_rate - f.curvature * f.speed
-    tau = _PREDICTION_STEP_S
-    for i in range(max(1, int(round(s.horizon_s / tau))) + 1):
-        if not lo <= lateral <= hi:
-            return "departure"
-        if i > 0 and not side_lo <= lateral <= side_hi:
-            return "collision"
-        heading_error += drift * tau
-        lateral += f.speed * math.sin(heading_error) * tau
-    return None
-
-
-_PREDICTION_STEP_S = 0.05
 
 
 @dataclass
@@ -100,7 +67,7 @@ class Overseer:
         if f.step <= w.last_step:
             raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
         w.last_step = f.step
-        danger = judge_danger(f, self.settings.danger, self.dt) is not None
+        danger = self._judge(f) is not None
         w.danger_streak = w.danger_streak + 1 if danger else 0
         # Safe enough to hand back: no danger, and no vehicle right alongside.
         safe = not danger and min(f.clear_left, f.clear_right) >= self.settings.handback_clearance_m
@@ -123,6 +90,10 @@ class Overseer:
     def forget(self, vehicle_id: str) -> None:
         """Drop a vehicle that has gone (its state would otherwise linger)."""
         self._watches.pop(vehicle_id, None)
+
+    def _judge(self, f: Features) -> str | None:
+        danger = self.settings.danger
+        return judge_danger(f, danger, self.dt, danger.reaction_steps(self.settings.delay, self.dt), self.expert)
 
     def idle(self) -> None:
         """Nothing to read between states."""

@@ -37,10 +37,12 @@ def test_nothing_gets_past_the_default_overseer(scenario):
     assert m.takeover_steps < m.kept["lbb"] <= m.steps
 
 
-def test_a_slow_overseer_lets_failures_through_and_intervenes_less():
+def test_a_slow_overseer_lets_failures_through_though_it_steps_in_longer():
+    # p_c looks as far ahead as the delay reaches, so a slower overseer keeps control longer;
+    # a bend it cannot see coming still outruns a 1.6 s reaction.
     fast, slow = run("racetrack", "zero", 0.5, 1.0), run("racetrack", "zero", 1.5, 1.0)
     assert fast.departures == 0 and slow.departures > 0
-    assert slow.takeover_steps < fast.takeover_steps
+    assert slow.takeover_steps > fast.takeover_steps
 
 
 def test_a_wandering_driver_gets_many_takeovers_and_lbb_keeps_their_windows():
@@ -111,7 +113,7 @@ def test_rollout_file_then_flags_and_the_backends_profile(tmp_path, monkeypatch)
     s, truck = got[1], overseer_profile("truck")
     assert (s.backend, s.truck_scenario, s.minutes, s.world.seed, s.world.scenario) == ("truck-sim", "cross", 0.5, 4, "racetrack")
     assert (s.backtrack.m, s.backtrack.k, s.overseer.delay.jitter, s.overseer.danger.min_gap_m) == (3, 2, 0.1, 1.0)
-    assert (s.overseer.danger.horizon_s, s.overseer.danger.side_margin_m, s.overseer.handback_clearance_m) == (1.5, 0.2, 0.6)  # the truck profile
+    assert (s.overseer.danger.min_policy_s, s.overseer.danger.side_margin_m, s.overseer.handback_clearance_m) == (1.5, 0.2, 0.6)  # the truck profile
     assert s.overseer.expert == truck.expert
 
 

@@ -62,7 +62,7 @@ def test_the_backend_brings_its_overseer_profile_and_later_settings_land_on_it()
     truck = overseer_profile("truck")
     s = experiment_settings([("overseer.danger.ttc_s", "4"), ("backend", "truck-sim"), ("truck_scenario", "cross")])
     assert (s.backend, s.truck_scenario, s.overseer.danger.ttc_s) == ("truck-sim", "cross", 4.0)
-    assert s.overseer.danger.horizon_s == truck.danger.horizon_s != overseer_profile("car").danger.horizon_s
+    assert s.overseer.danger.min_policy_s == truck.danger.min_policy_s != overseer_profile("car").danger.min_policy_s
     assert s.overseer.handback_clearance_m == truck.handback_clearance_m
 
 

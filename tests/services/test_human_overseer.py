@@ -506,7 +506,7 @@ def test_both_overseers_satisfy_the_protocol_with_its_signatures():
             assert [p.default for p in got.parameters.values()] == [p.default for p in wanted.parameters.values()], (type(made).__name__, name)
     sim = Overseer(overseer_profile("car"))
     assert sim.watches("car-0") and sim.watches("car-7")  # one simulated overseer judges a whole fleet
-    assert sim.describe() == "the simulated overseer (delay 0.50 s, horizon 0.80 s)"
+    assert sim.describe() == "the simulated overseer (delay 0.50 s, horizon 1.00 s)"
     person = scripted_person(FakeTime())
     assert person.watches("car-3") and not person.watches("car-0")  # the first vehicle seen is the person's
 

@@ -7,7 +7,8 @@ import pytest
 
 from common.driving import Features
 from common.oversight import DangerSettings, DelaySettings, OverseerSettings
-from services.overseer.overseer import Overseer, judge_danger
+from services.overseer.danger import judge_danger
+from services.overseer.overseer import Overseer
 
 SAFE = Features(
     step=0,
@@ -43,28 +44,22 @@ def at(step, **changes):
 
 
 def test_danger_judgement():
-    s = DangerSettings(horizon_s=1.0)
+    s = DangerSettings()
     assert judge_danger(SAFE, s, DT) is None
-    # heading 0.2 rad at 10 m/s: lateral +1.99 m after 1 s, still inside; 0.25 rad: 2.47 m, out
-    assert judge_danger(at(0, heading_error=0.2), s, DT) is None
-    assert judge_danger(at(0, heading_error=0.25), s, DT) == "departure"
-    # the lane bends away (curvature 0.05 rad/m) while the car goes straight: -½·κ·v²·τ² -> -2.5 m at 1 s
-    assert judge_danger(at(0, curvature=0.05), s, DT) == "departure"
-    # ... but not if the car turns with it
-    assert judge_danger(at(0, curvature=0.05, yaw_rate=0.5), s, DT) is None
     assert judge_danger(at(0, ttc=1.9), s, DT) == "collision"
     assert judge_danger(at(0, gap=1.0), s, DT) == "collision"
-    # drifting right at 10·sin(0.1) ≈ 1 m/s towards a car 1.2 m away (margin 0.5): collision
-    assert judge_danger(at(0, heading_error=0.1, clear_right=1.2), s, DT) == "collision"
-    assert judge_danger(at(0, heading_error=0.1, clear_left=1.2), s, DT) is None
     assert judge_danger(at(0, on_road=False), s, DT) == "departure"
     assert judge_danger(at(0, crashed=True), s, DT) == "collision"
+    # heading 0.3 rad at 10 m/s, 3 m/s towards the edge 2 m away: the expert turns it round if
+    # it reacts now, not after 3 more steps of the policy (services/overseer/danger.py)
+    assert judge_danger(at(0, heading_error=0.3), s, DT, reaction_steps=0) is None
+    assert judge_danger(at(0, heading_error=0.3), s, DT, reaction_steps=3) == "departure"
 
 
 def drive(overseer, vid, dangerous_steps, n=20, episode=0):
     verdicts = []
     for t in range(n):
-        f = at(t, heading_error=0.5 if t in dangerous_steps else 0.0)
+        f = at(t, ttc=1.0 if t in dangerous_steps else 100.0)  # a car 1 s ahead: danger at any delay
         verdicts.append(overseer.judge(vid, episode, f))
     return verdicts
 
@@ -118,7 +113,7 @@ def test_each_vehicle_is_judged_as_if_alone():
     mixed = {"a": [], "b": []}
     for t in range(20):
         for vid in ("b", "a"):
-            f = at(t, heading_error=0.5 if t in dangers[vid] else 0.0)
+            f = at(t, ttc=1.0 if t in dangers[vid] else 100.0)
             mixed[vid].append(together.judge(vid, 0, f))
     for vid in dangers:
         assert [x.takeover for x in mixed[vid]] == [x.takeover for x in alone[vid]]
