@@ -5,7 +5,11 @@ each drive and the loss curve of each training round.
 episode ordinal, the step and its simulated time, who drove, whether a takeover began
 there, whether the episode ended in a failure despite the overseer, and the live
 sub-goal distance ‖φ̂_k(s_{t−k}) − φ(s_t)‖ the sub-goal policy computed at that step
-(NaN for the branched policy and the first k steps of an episode). `save` writes
+(NaN for the branched policy and the first k steps of an episode), and what it takes
+to tell afterwards why a failure got past the overseer: the overseer's danger flag,
+the policy's and the applied steering, and the privileged features the overseer
+judged (`FEATURE_FIELDS`: where the car was in its corridor, how it was turning,
+what was ahead and alongside). `save` writes
 ``runs/<run>/steps/iter-<i>.npz``: plain numeric arrays, no pickle, read back with
 `load_steps` (``allow_pickle=False``).
 
@@ -33,6 +37,12 @@ from common.driving import DRIVER_EXPERT
 
 FAILURES = ("crash", "departure")
 STEP_FIELDS = ("episode", "step", "sim_time", "driver", "takeover_start", "failure", "subgoal_distance")
+FEATURE_FIELDS = (
+    "speed", "command", "lateral_offset", "heading_error", "corridor_lo", "corridor_hi", "curvature", "yaw_rate", "gap", "ttc", "clear_left", "clear_right",
+)  # fmt: skip
+"""Features of the step as the overseer judged it (before the action), one float column each."""
+DIAGNOSTIC_FIELDS = ("danger", "policy_steer", "applied_steer", *FEATURE_FIELDS)
+"""Columns a steps file may carry beyond `STEP_FIELDS` (files written before they were added lack them)."""
 
 
 class StepLog:
@@ -41,7 +51,7 @@ class StepLog:
     def __init__(self, policy=None):
         self.policy = policy
         """The policy whose `subgoals` (a `SubgoalDistance`) holds this step's distance, if any."""
-        self._columns: dict[str, list] = {name: [] for name in STEP_FIELDS}
+        self._columns: dict[str, list] = {name: [] for name in (*STEP_FIELDS, *DIAGNOSTIC_FIELDS)}
         self._episode = -1
         self._previous_driver: int | None = None
 
@@ -61,6 +71,11 @@ class StepLog:
         c["takeover_start"].append(step.driver == DRIVER_EXPERT and self._previous_driver != DRIVER_EXPERT)
         c["failure"].append(info["observation"].end_reason in FAILURES)
         c["subgoal_distance"].append(distance)
+        c["danger"].append(bool(info["verdict"].danger))
+        c["policy_steer"].append(float(info["policy_action"][0]))
+        c["applied_steer"].append(float(np.asarray(info["applied"])[0]))
+        for name in FEATURE_FIELDS:
+            c[name].append(float(getattr(info["features"], name)))
         self._previous_driver = step.driver
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -73,6 +88,8 @@ class StepLog:
             "takeover_start": np.asarray(c["takeover_start"], dtype=bool),
             "failure": np.asarray(c["failure"], dtype=bool),
             "subgoal_distance": np.asarray(c["subgoal_distance"], dtype=np.float64),
+            "danger": np.asarray(c["danger"], dtype=bool),
+            **{name: np.asarray(c[name], dtype=np.float64) for name in ("policy_steer", "applied_steer", *FEATURE_FIELDS)},
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -89,12 +106,13 @@ class StepLog:
 
 
 def load_steps(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """A `StepLog` file's arrays (no pickle: object arrays are refused)."""
+    """A `StepLog` file's arrays (no pickle: object arrays are refused): `STEP_FIELDS`, and
+    whichever `DIAGNOSTIC_FIELDS` it has."""
     with np.load(path, allow_pickle=False) as data:
         missing = set(STEP_FIELDS) - set(data.files)
         if missing:
             raise ValueError(f"{path}: not a steps file (missing {sorted(missing)})")
-        return {name: data[name] for name in STEP_FIELDS}
+        return {name: data[name] for name in (*STEP_FIELDS, *DIAGNOSTIC_FIELDS) if name in data.files}
 
 
 class LossLog:

@@ -72,6 +72,13 @@ def test_tiny_run_writes_results_and_is_reproducible(tmp_path):
         assert int(steps["takeover_start"].sum()) == line["takeovers"] and int(steps["failure"].sum()) == line["failures"]
         assert int((steps["driver"] == DRIVER_EXPERT).sum()) == line["takeover_steps"]
         assert (np.isnan(steps["subgoal_distance"]) == (steps["step"] < 3)).all()  # k = 3 steps of each episode before the first
+        # the diagnostics: the policy's steering is what was applied wherever it drove, every
+        # takeover follows a danger flag, and the corridor holds the car at every step it judged
+        policy = steps["driver"] != DRIVER_EXPERT
+        assert np.array_equal(steps["applied_steer"][policy], steps["policy_steer"][policy])
+        starts = np.flatnonzero(steps["takeover_start"])
+        assert all(steps["danger"][max(0, t - 5) : t + 1].any() for t in starts if steps["step"][t] > 0)
+        assert (steps["corridor_lo"] < steps["corridor_hi"]).all() and (steps["speed"] > 0).all()
     bc_curve, round_1 = read_losses(run_dir / "losses" / "v0.jsonl"), read_losses(run_dir / "losses" / "v1.jsonl")
     assert [x["step"] for x in bc_curve] == [4] and [x["step"] for x in round_1] == [3]  # every 25 steps, and the rest
     assert round_1[0]["loss"] == pytest.approx(a[1]["losses"]["loss"])  # the round's mean
