@@ -77,8 +77,10 @@ def run_experiment(settings: ExperimentSettings, resume: bool = False) -> list[d
             learner.save(run_dir / "checkpoints")
         for iteration in range(len(lines), s.iterations):
             if learner.version < iteration:  # the last drive's data is not trained on yet
-                log.info("training %d steps on %d frames for version %d", s.learner.steps_per_iteration, store_frames(learner), iteration)
-                train_round(s, learner, s.learner.steps_per_iteration)
+                frames = store_frames(learner)
+                steps = s.learner.round_steps(frames)
+                log.info("training %d steps on %d frames for version %d", steps, frames, iteration)
+                train_round(s, learner, steps)
                 learner.save(run_dir / "checkpoints")
             line = run_iteration(s, learner, iteration)
             append_metrics(metrics_path, line)

@@ -216,7 +216,7 @@ class LearnerService:
         lines = read_metrics(self.metrics_path)
         for iteration in range(len(lines), self.s.iterations):
             if self.learner.version < iteration:
-                self.train(self.s.learner.steps_per_iteration)
+                self.train(self.s.learner.round_steps(store_frames(self.learner)))
             start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
             self.lags = []
             reports = self.phase(iteration, "drive", iteration, self.s.minutes_per_iteration, self.s.collect)

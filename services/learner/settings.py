@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +86,10 @@ class LearnerSettings:
     """Gradient steps of iteration 0 (behaviour cloning on the demonstrations)."""
     steps_per_iteration: int = field(default=250, metadata=flag("train-steps"))
     """Gradient steps after each later iteration's data joins the set."""
+    train_epochs: float = 0.0
+    """When above 0, each later round trains this many passes over the labelled frames
+    (batches of `batch_size`) if that is more than `train-steps`, so the training grows with
+    the data set; 0 keeps the fixed `train-steps` whatever the data size."""
     augment_pad: int = 4
     """Random-shift augmentation, pixels (0 turns it off)."""
     negatives: NegativeSampling = NegativeSampling.NEAR
@@ -103,11 +108,15 @@ class LearnerSettings:
     model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout"))
     """The network; its shape follows the policy, the backend's commands and the world's frames."""
 
+    def round_steps(self, labelled_frames: int) -> int:
+        """Gradient steps of a round after iteration 0 on a data set of `labelled_frames`."""
+        return max(self.steps_per_iteration, math.ceil(self.train_epochs * labelled_frames / self.batch_size))
+
     def __post_init__(self):
         if self.batch_size < 1 or self.threads < 1:
             raise ValueError(f"batch_size and threads must be at least 1, got {self.batch_size} and {self.threads}")
-        if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch) < 0:
-            raise ValueError("bc_steps, steps_per_iteration (train steps), augment_pad and prefetch cannot be negative")
+        if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch, self.train_epochs) < 0:
+            raise ValueError("bc_steps, steps_per_iteration (train steps), train_epochs, augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
 

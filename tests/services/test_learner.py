@@ -113,3 +113,13 @@ def test_live_subgoal_distance_compares_the_prediction_of_k_steps_ago_with_the_g
     d.reset()
     d.observe(g_hats[0], goals[0])
     assert d.latest is None
+
+
+def test_a_round_grows_with_the_data_only_when_epochs_are_asked_for():
+    fixed = LearnerSettings(steps_per_iteration=250, batch_size=64)
+    assert [fixed.round_steps(n) for n in (0, 1_000, 100_000)] == [250, 250, 250]
+    grows = LearnerSettings(steps_per_iteration=250, batch_size=64, train_epochs=20)
+    # 20 passes over 640 frames are 200 batches of 64: the floor of 250 holds; over 1,000 frames, 312.5 -> 313
+    assert [grows.round_steps(n) for n in (640, 1_000, 6_400)] == [250, 313, 2_000]
+    with pytest.raises(ValueError, match="train_epochs"):
+        LearnerSettings(train_epochs=-1)
