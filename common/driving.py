@@ -43,6 +43,19 @@ class ActionError(ValueError):
     """An action that no backend may execute."""
 
 
+MIN_SPEED_MPS = 0.5
+"""Below this speed a wheel angle is not sized on lateral acceleration (nor read back from the yaw rate)."""
+
+
+def wheel_angle_per_step(jerk_mps3: float, speed: float, wheelbase_half: float, dt: float) -> float:
+    """How far the wheel angle may move in one step of `dt` s, rad, when the lateral
+    acceleration it steers for, v²·δ/(2l) on the kinematic bicycle, may change at
+    `jerk_mps3`: the one rate that the overseer's danger judgement assumes of the
+    policy's steering and that the actor holds the policy to."""
+    per_mps2 = 2 * wheelbase_half / max(speed, MIN_SPEED_MPS) ** 2  # wheel angle per m/s² of lateral acceleration
+    return jerk_mps3 * per_mps2 * dt
+
+
 def validate_action(action) -> np.ndarray:
     """Return ``action`` as float32 ``[steer, brake]``, or raise `ActionError`."""
     a = np.asarray(action, dtype=np.float64)

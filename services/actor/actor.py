@@ -24,10 +24,11 @@ from typing import Protocol
 
 import numpy as np
 
-from common.driving import DRIVER_EXPERT, DRIVER_POLICY, Features, Verdict, validate_action
+from common.driving import DRIVER_EXPERT, DRIVER_POLICY, STEER, Features, Verdict, validate_action
 from common.metrics import MetricsTracker, RolloutMetrics
 from services.actor.backtracker import Backtracker, Step
 from services.actor.noise import SteeringNoise
+from services.actor.steering_limit import SteeringLimit
 from services.actor.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
@@ -115,6 +116,7 @@ class Actor:
         between_steps: Callable[[], None] | None = None,
         demonstration: SteeringNoise | None = None,
         silence_s: float = 0.4,
+        steering_limit: SteeringLimit | None = None,
     ):
         self.actor_id = actor_id
         self.vehicle = vehicle
@@ -131,6 +133,9 @@ class Actor:
         self.silence_s = silence_s
         """Real time only: with no verdict for this long the vehicle is stopped and the
         episode ends ("overseer_silent"); the next one starts once the overseer answers."""
+        self.steering_limit = steering_limit
+        """Holds the policy's steering to the rate the overseer's danger judgement assumes
+        (services/actor/steering_limit.py); None leaves it unheld."""
         self.metrics = MetricsTracker()
         self.clock: RealTimeClock | None = None
         self.last_end_reason: str | None = None
@@ -144,6 +149,14 @@ class Actor:
                 log.error("%s: e-stopped; no more driving until a person resets it", self.actor_id)
                 break
         return self.metrics.result()
+
+    def _held(self, policy_action: np.ndarray, previous_steer: float, features: Features) -> np.ndarray:
+        """The policy's action with its steering held to `steering_limit`, if there is one."""
+        if self.steering_limit is None:
+            return policy_action
+        held = policy_action.copy()
+        held[STEER] = self.steering_limit.apply(float(policy_action[STEER]), previous_steer, features)
+        return held
 
     def run_episode(self, max_seconds: float = float("inf")) -> float:
         """One episode (or its first `max_seconds`); returns the seconds driven.
@@ -159,6 +172,7 @@ class Actor:
             self.policy.reset()
         realtime = self.vehicle.realtime
         start_time, reason = features.sim_time, None
+        previous_steer = 0.0  # every episode starts with the wheels straight
         verdict: Verdict | None
         while True:
             if self.between_steps is not None:
@@ -182,8 +196,9 @@ class Actor:
                 if self.demonstration is not None:
                     expert_action, action = action, validate_action(self.demonstration.apply(action))
             else:
-                action, driver = policy_action, DRIVER_POLICY
+                action, driver = self._held(policy_action, previous_steer, features), DRIVER_POLICY
             applied = self.vehicle.send_action(action)
+            previous_steer = float(np.asarray(applied)[STEER])
             step = Step(
                 step=features.step,
                 frames=ob.frames,

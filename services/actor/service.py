@@ -36,6 +36,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.backends import backend_kind
 from common.bus import declare_alive, put_latest, put_reliable
 from common.codec import (
     CameraMessage,
@@ -56,6 +57,7 @@ from common.codec import (
 from common.collection import BacktrackSettings
 from common.driving import Features, Verdict
 from common.models import ModelSettings
+from common.oversight import overseer_profile
 from common.seeding import demonstration_seed, iteration_seed
 from common.weights import WeightsError
 from services.actor.actor import Actor
@@ -66,6 +68,7 @@ from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.progress import PhaseProgress
 from services.actor.settings import ActorServiceSettings
 from services.actor.shipper import SegmentShipper
+from services.actor.steering_limit import policy_steering_limit
 
 log = logging.getLogger(__name__)
 
@@ -359,6 +362,8 @@ class ActorService:
         s = settings
         keys.validate_name(s.actor_id, "actor id")
         self.info = backend_info(s.vehicle)
+        self.assumed_jerk_mps3 = overseer_profile(backend_kind(s.vehicle.backend).overseer_profile).danger.policy_jerk_mps3
+        """What the overseer of this backend's scale assumes of the policy's steering (the actor holds it to that)."""
         self.model_settings = ModelSettings(
             policy=s.policy,
             encoder=s.encoder,
@@ -462,6 +467,9 @@ class ActorService:
             between_steps=None if demonstrating else self._between_steps,
             demonstration=SteeringNoise(s.noise, seed=s.seed) if demonstrating else None,
             silence_s=s.silence_s,
+            steering_limit=policy_steering_limit(
+                overseer_profile(backend_kind(s.vehicle.backend).overseer_profile).danger.policy_jerk_mps3, vehicle.control_hz
+            ),
         )
         log.info("iteration %d: %s for %.1f simulated minutes (seed %d)", schedule.iteration, schedule.phase, schedule.minutes, seed)
         self.link.policy_version = policy.version

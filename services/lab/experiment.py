@@ -43,6 +43,7 @@ from services.actor.backends import BackendSettings, make_vehicle
 from services.actor.backtracker import Backtracker
 from services.actor.noise import SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
+from services.actor.steering_limit import policy_steering_limit
 from services.lab.recording import LossLog, StepLog
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner
@@ -187,7 +188,9 @@ def drive(s, learner, policy, seed, minutes, backtrack, overseer, noise=None, on
     vehicle = make_vehicle(BackendSettings(backend=s.backend, world=s.world, truck_scenario=s.truck_scenario), seed)
     kept = Kept(learner)
     adder = Backtracker(backtrack, sink=kept, actor_id=ACTOR_ID)
-    actor = Actor(ACTOR_ID, vehicle, policy, LocalOverseerLink(Overseer(overseer), ACTOR_ID), [adder], on_step=on_step, demonstration=noise)
+    limit = policy_steering_limit(overseer.danger.policy_jerk_mps3, vehicle.control_hz)
+    link = LocalOverseerLink(Overseer(overseer), ACTOR_ID)
+    actor = Actor(ACTOR_ID, vehicle, policy, link, [adder], on_step=on_step, demonstration=noise, steering_limit=limit)
     try:
         return actor.run(minutes * 60.0), kept
     finally:

@@ -27,7 +27,7 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING
 
-from common.driving import Features
+from common.driving import MIN_SPEED_MPS, Features, wheel_angle_per_step
 from services.overseer.expert import Expert
 
 if TYPE_CHECKING:
@@ -35,8 +35,6 @@ if TYPE_CHECKING:
 
 PREDICTION_STEP_S = 0.05
 """Integration step of the prediction, s (at most; a policy step is split evenly)."""
-MIN_SPEED = 0.5
-"""Below this speed, m/s, the wheel angle is not read back from the yaw rate."""
 
 
 def judge_danger(f: Features, s: DangerSettings, dt: float, reaction_steps: int = 0, expert: Expert | None = None) -> str | None:
@@ -79,8 +77,7 @@ def _policy_steering(f: Features, s: DangerSettings, dt: float) -> list[tuple[fl
     step after it), rad: held as it is; changing either way at the rate that changes the lateral acceleration
     v²·δ/(2l) at `s.policy_jerk_mps3`; and in a bend, jumping to the bend's own wheel angle missed by
     `s.policy_bend_error` of it either way."""
-    per_mps2 = 2 * f.wheelbase_half / max(f.speed, MIN_SPEED) ** 2  # wheel angle per m/s² of lateral acceleration
-    rate = min(s.policy_jerk_mps3 * per_mps2 * dt, f.max_steering)
+    rate = min(wheel_angle_per_step(s.policy_jerk_mps3, f.speed, f.wheelbase_half, dt), f.max_steering)
     cases = [(0.0, 0.0)]
     if rate > 0:
         cases += [(0.0, -rate), (0.0, rate)]
@@ -100,7 +97,7 @@ def bend_wheel_angle(f: Features) -> float:
 
 def current_wheel_angle(f: Features) -> float:
     """The wheel angle that produces the measured yaw rate at the current speed, rad (bicycle model)."""
-    if f.speed < MIN_SPEED or f.wheelbase_half <= 0:
+    if f.speed < MIN_SPEED_MPS or f.wheelbase_half <= 0:
         return 0.0
     sin_beta = max(-1.0, min(1.0, f.yaw_rate * f.wheelbase_half / f.speed))
     angle = math.atan(2 * math.tan(math.asin(sin_beta)))

@@ -72,10 +72,13 @@ def test_tiny_run_writes_results_and_is_reproducible(tmp_path):
         assert int(steps["takeover_start"].sum()) == line["takeovers"] and int(steps["failure"].sum()) == line["failures"]
         assert int((steps["driver"] == DRIVER_EXPERT).sum()) == line["takeover_steps"]
         assert (np.isnan(steps["subgoal_distance"]) == (steps["step"] < 3)).all()  # k = 3 steps of each episode before the first
-        # the diagnostics: the policy's steering is what was applied wherever it drove, every
-        # takeover follows a danger flag, and the corridor holds the car at every step it judged
-        policy = steps["driver"] != DRIVER_EXPERT
-        assert np.array_equal(steps["applied_steer"][policy], steps["policy_steer"][policy])
+        # the diagnostics: where the policy drove, its steering reached the wheels held to the
+        # overseer's assumed rate (services/actor/steering_limit.py: at most 0.04 of full lock a
+        # step at the racetrack's 10 m/s), every takeover follows a danger flag, and the corridor
+        # holds the car at every step it judged
+        policy = (steps["driver"] != DRIVER_EXPERT) & (steps["step"] > 0)
+        change = np.abs(np.diff(steps["applied_steer"], prepend=0.0))[policy]
+        assert change.max() <= 0.045 and np.abs(steps["applied_steer"] - steps["policy_steer"])[policy].max() > 0
         starts = np.flatnonzero(steps["takeover_start"])
         assert all(steps["danger"][max(0, t - 5) : t + 1].any() for t in starts if steps["step"][t] > 0)
         assert (steps["corridor_lo"] < steps["corridor_hi"]).all() and (steps["speed"] > 0).all()
