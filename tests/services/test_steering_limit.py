@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from test_overseer import SAFE
 
 from common.driving import wheel_angle_per_step
 from services.actor.steering_limit import SteeringLimit, policy_steering_limit
-from test_overseer import SAFE
 
 
 def test_the_limit_follows_the_speed_as_the_overseer_assumes():
