@@ -31,8 +31,9 @@ class FailureContext:
     sim_time: float
     expert_drove: bool
     """The expert had control at the last step: the takeover came too late to save the car."""
-    since_danger_s: float
-    """From the first step of the last unbroken run of danger flags to the failure, s (NaN: no flag in the episode, or unknown)."""
+    since_danger_s: float | None
+    """From the first step of the last unbroken run of danger flags to the failure, s (NaN: no flag in the
+    episode; None: unknown, a file without the danger column)."""
     since_handback_s: float
     """From the last step the expert drove to the failure, s (NaN: it never drove in this episode)."""
     corridor_margin_m: float
@@ -40,7 +41,12 @@ class FailureContext:
 
     def describe(self) -> str:
         who = "the expert (too late)" if self.expert_drove else "the policy"
-        danger = "no danger flagged" if math.isnan(self.since_danger_s) else f"danger flagged {self.since_danger_s:.1f} s before"
+        if self.since_danger_s is None:
+            danger = "danger flags not recorded"
+        elif math.isnan(self.since_danger_s):
+            danger = "no danger flagged"
+        else:
+            danger = f"danger flagged {self.since_danger_s:.1f} s before"
         handback = "" if math.isnan(self.since_handback_s) else f", {self.since_handback_s:.1f} s after a handback"
         margin = "" if math.isnan(self.corridor_margin_m) else f", {self.corridor_margin_m:+.2f} m inside the corridor"
         return f"episode {self.episode} at {self.sim_time:.1f} s: {who} drove; {danger}{handback}{margin}"
@@ -65,11 +71,11 @@ def failure_contexts(steps: dict[str, np.ndarray]) -> list[FailureContext]:
     return out
 
 
-def _since_danger(steps: dict[str, np.ndarray], first: int, last: int) -> float:
+def _since_danger(steps: dict[str, np.ndarray], first: int, last: int) -> float | None:
     if "danger" not in steps:
-        return math.nan
+        return None
     flags = steps["danger"][first : last + 1]
-    if not flags[-1] and not flags.any():
+    if not flags.any():
         return math.nan
     # the start of the run of flags that reaches the last flagged step
     end = first + int(np.flatnonzero(flags)[-1])

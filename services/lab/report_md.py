@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+from services.lab.failure_context import failure_contexts
 from services.lab.report import (
     FALSE_ALARM_RATE,
     INTERVAL,
@@ -14,6 +15,7 @@ from services.lab.report import (
     Measure,
     Report,
     axis_summary,
+    cell_steps,
     failures,
     fmt,
     frames_per_intervention_stats,
@@ -102,7 +104,12 @@ def failures_table(report: Report) -> list[str]:
         counts = [failures(line) for line in cell.lines]
         out.append(f"| {cell.name} | " + " | ".join(map(str, counts + ["–"] * (n - len(counts)))) + f" | {sum(counts)} |")
     total = sum(failures(line) for c in report.cells for line in c.lines)
-    return out + ["", f"All cells: {total} failures past the overseer.", ""]
+    out += ["", f"All cells: {total} failures past the overseer.", ""]
+    contexts = [(cell.name, i, c) for cell in report.cells for i, steps in enumerate(cell_steps(cell)) for c in failure_contexts(steps)]
+    if contexts:
+        out += ["How each came about (services/lab/failure_context.py; the steps file of its drive):", ""]
+        out += [f"- {name}, iteration {i}: {c.describe()}" for name, i, c in contexts] + [""]
+    return out
 
 
 def axis_table(report: Report, axis: str, name: str, title: str) -> list[str]:

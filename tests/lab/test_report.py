@@ -173,3 +173,30 @@ def test_the_report_files(sweep, tmp_path):
     # frames per intervention: 40/2, 44/2, 48/2 over the iterations with a takeover; 4 frames/s
     assert "| subgoal-lbb | 3 | 22.0 | 4.0 | 5.50 |" in md
     assert "| subgoal-lbb-s2 | 1 | 0 | 1 |" in md and "All cells: 1 failures past the overseer." in md
+
+
+def test_how_a_failure_came_about_from_hand_made_steps():
+    from services.lab.failure_context import failure_contexts
+
+    # episode 0: the expert hands back at step 3, danger flagged from step 6, the policy departs at step 8
+    # (0.2 s steps, 0.6 s margin left, then -0.1 m: outside); episode 1 ends in time
+    n = 14
+    steps = {
+        "episode": np.array([0] * 9 + [1] * 5),
+        "sim_time": np.concatenate([np.arange(9) * 0.2, np.arange(5) * 0.2]),
+        "driver": np.array([E, E, E, E, P, P, P, P, P, P, P, P, P, P]),
+        "failure": np.array([False] * 8 + [True] + [False] * 5),
+        "danger": np.array([False] * 6 + [True, True, False] + [False] * 5),
+        "lateral_offset": np.full(n, 1.9),
+        "corridor_lo": np.full(n, -2.0),
+        "corridor_hi": np.full(n, 2.0),
+    }
+    (c,) = failure_contexts(steps)
+    assert (c.episode, c.expert_drove) == (0, False)
+    assert c.sim_time == pytest.approx(1.6) and c.since_danger_s == pytest.approx(0.4) and c.since_handback_s == pytest.approx(1.0)
+    assert c.corridor_margin_m == pytest.approx(0.1)
+    assert c.describe() == "episode 0 at 1.6 s: the policy drove; danger flagged 0.4 s before, 1.0 s after a handback, +0.10 m inside the corridor"
+    # a file from before the diagnostic columns: what the basic columns allow
+    basic = {k: v for k, v in steps.items() if k not in ("danger", "lateral_offset", "corridor_lo", "corridor_hi")}
+    (old,) = failure_contexts(basic)
+    assert old.since_danger_s is None and math.isnan(old.corridor_margin_m) and "not recorded" in old.describe()
