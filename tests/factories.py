@@ -2,6 +2,8 @@
 
 Imported as ``factories`` (tests/conftest.py's folder is on sys.path)."""
 
+import os
+
 import numpy as np
 
 from common import codec
@@ -104,3 +106,12 @@ def reencode(kind: str, obj) -> bytes:
     if kind == "weights":
         return codec.encode_weights(obj.payload, obj.policy, obj.fingerprint)
     return getattr(codec, f"encode_{kind}")(obj)
+
+
+def fill_disk(path, leave: int):
+    """Fill the file system of `path` (a `small_disk`) with a ballast file until about `leave` bytes are free; returns the ballast (delete it to free them)."""
+    ballast = path / "ballast"
+    st = os.statvfs(path)
+    with open(ballast, "wb") as f:
+        f.write(bytes(max(st.f_bavail * st.f_frsize - leave, 0)))
+    return ballast

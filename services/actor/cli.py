@@ -29,7 +29,8 @@ def actor_command(settings: ActorServiceSettings):
 
 
 def drive(settings: ActorServiceSettings) -> None:
-    """Join the bus and drive until SIGINT/SIGTERM (or the run's end); exit 1 if the vehicle's hardware fails."""
+    """Join the bus and drive until SIGINT/SIGTERM (or the run's end); exit 1 if the vehicle's hardware fails or the disk is full."""
+    from common.durable import DiskFull
     from common.logs import setup_logging
     from common.process import stop_on_signals
 
@@ -42,6 +43,9 @@ def drive(settings: ActorServiceSettings) -> None:
     with bus.open_session(settings.bus.options()) as session:
         try:
             ActorService(session, settings).run(stop)
+        except DiskFull as e:  # the spool's disk: no segment can be kept, so none may be cut
+            log.error("%s: the actor stops; what it spooled stays there and is sent when it starts again", e)
+            raise typer.Exit(1) from e
         except (OSError, CameraError) as e:  # the vehicle's hardware: a serial port or a camera that does not open
             log.error("cannot drive %s: %s", settings.vehicle.backend, e)
             raise typer.Exit(1) from e

@@ -1,18 +1,25 @@
 """The actor's side of durable segment delivery: a disk spool, emptied only by the learner's acks.
 
 `SegmentShipper` owns a spool directory (e.g. ``runs/<run>/spool/<actor>/``). `ship`
-encodes a segment, writes it there atomically (temporary file, fsync, rename, fsync of
-the directory) and returns: from then on the segment survives a crash of the actor.
-A background thread sends the spooled segments, oldest first, one at a time (a
-segment the learner refuses goes to the back of the line), as the payload of a query
-on ``lfi/<run>/learner/ingest`` and deletes a file only after a
-reply that decodes as an ack with ``durable`` set for that very segment id. Anything
-else (no learner, a timeout, an error reply, an undecodable reply) is retried with
+encodes a segment, writes it there as one sealed record (`common.durable.seal`: magic,
+length, crc32, the encoded segment) atomically (temporary file, fsync, rename, fsync
+of the directory) and returns: from then on the segment survives a crash of the
+actor. A full disk raises `common.durable.DiskFull` naming the spool. A background
+thread sends the spooled segments, oldest first, one at a time (a segment the learner
+refuses goes to the back of the line), as the payload of a query on
+``lfi/<run>/learner/ingest`` and deletes a file only after a reply that decodes as an
+ack with ``durable`` set for that very segment id. Every file's checksum is checked
+when the spool is opened and again before each send: a damaged file is logged as an
+error, moved aside as ``.bad`` and never sent. Files written before spool files were
+sealed (a bare encoded segment) still load and are sent as they decode. Anything else
+(no learner, a timeout, an error reply, an undecodable reply) is retried with
 exponential back-off (`ShipperSettings`), logged once per change of state rather than
 once per try; when no learner is there the thread waits for one to appear rather
-than for the back-off. A new shipper on an old spool re-sends what an earlier run left
-behind; the learner acks re-sent segments as duplicates, so delivery is at least
-once and storage exactly once. The actor's loop::
+than for the back-off, and while the learner says its disk is full it tries once
+every `ShipperSettings.disk_full_wait_s`, keeping everything in the spool. A new
+shipper on an old spool re-sends what an earlier run left behind; the learner acks
+re-sent segments as duplicates, so delivery is at least once and storage exactly
+once. The actor's loop::
 
     with SegmentShipper(session, run, run_dir / "spool" / actor_id) as shipper:
         for segment in segments:
@@ -38,7 +45,7 @@ import zenoh
 
 from common import keys
 from common.codec import CodecError, decode_ack, decode_segment, encode_segment
-from common.durable import fsync_dir
+from common.durable import DISK_FULL_REPLY, ChecksumError, disk_full_at, fsync_dir, is_sealed, seal, unseal, write_all
 from common.segment import Segment
 
 log = logging.getLogger(__name__)
@@ -59,10 +66,12 @@ class ShipperSettings:
     """Wait before the first retry of a segment that was not acked."""
     backoff_max_s: float = 5.0
     """Cap of the doubling wait between retries."""
+    disk_full_wait_s: float = 30.0
+    """Wait between tries while the learner says its disk is full, s (the spool keeps everything meanwhile)."""
 
     def __post_init__(self):
-        if not (self.timeout_s > 0 and 0 < self.backoff_initial_s <= self.backoff_max_s):
-            raise ValueError(f"shipper settings need timeout_s > 0 and 0 < backoff_initial_s <= backoff_max_s: {self}")
+        if not (self.timeout_s > 0 and 0 < self.backoff_initial_s <= self.backoff_max_s and self.disk_full_wait_s > 0):
+            raise ValueError(f"shipper settings need timeout_s > 0, 0 < backoff_initial_s <= backoff_max_s and disk_full_wait_s > 0: {self}")
 
 
 @dataclass
@@ -81,6 +90,10 @@ class ShipperCounters:
     """Tries that did not end in a durable ack (no learner, no reply, timeout, refusal), each followed by a retry."""
     bytes: int = 0
     """Payload bytes sent, retries included."""
+    damaged: int = 0
+    """Spool files whose checksum failed: moved aside as .bad, never sent."""
+    disk_full: int = 0
+    """Tries the learner refused because its disk is full (counted in retries too)."""
 
 
 class SpoolError(RuntimeError):
@@ -133,31 +146,31 @@ class SegmentShipper:
         """Spool ``segment`` durably and return its id; the thread delivers it later.
 
         Raises `CodecError` for a segment that does not encode (nothing is spooled),
-        OSError if the disk refuses the write.
+        `common.durable.DiskFull` if there is no room for it, OSError if the disk
+        refuses the write otherwise (nothing is spooled either way).
         """
         if self._closed:
             raise RuntimeError("shipper is closed")
-        payload = encode_segment(segment)
+        record = seal(encode_segment(segment))
         path = self.spool_dir / spool_name(segment.segment_id)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}{TMP_SUFFIX}")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
-        try:
-            view = memoryview(payload)
-            while view:
-                view = view[os.write(fd, view) :]
-            os.fsync(fd)
-        except BaseException:
+        with disk_full_at(self.spool_dir):
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+            try:
+                write_all(fd, record)
+                os.fsync(fd)
+            except BaseException:
+                os.close(fd)
+                tmp.unlink(missing_ok=True)
+                raise
             os.close(fd)
-            tmp.unlink(missing_ok=True)
-            raise
-        os.close(fd)
-        with self._cond:
-            # Under the lock: the thread may be deleting an acked file of the same name.
-            os.replace(tmp, path)
-            fsync_dir(self.spool_dir)  # the rename itself must survive a crash
-            self._pending.setdefault(segment.segment_id, path)
-            self._counters.shipped += 1
-            self._cond.notify_all()
+            with self._cond:
+                # Under the lock: the thread may be deleting an acked file of the same name.
+                os.replace(tmp, path)
+                fsync_dir(self.spool_dir)  # the rename itself must survive a crash
+                self._pending.setdefault(segment.segment_id, path)
+                self._counters.shipped += 1
+                self._cond.notify_all()
         return segment.segment_id
 
     def pending(self) -> int:
@@ -208,20 +221,33 @@ class SegmentShipper:
         for tmp in self.spool_dir.glob(f".*{TMP_SUFFIX}"):
             tmp.unlink(missing_ok=True)  # a ship() a crash cut short: it never returned, so nobody relies on it
         files = sorted(self.spool_dir.glob(f"*{SPOOL_SUFFIX}"), key=lambda p: (p.stat().st_mtime_ns, p.name))
+        unsealed = 0
         for path in files:
             try:
-                segment_id = decode_segment(path.read_bytes()).segment_id
+                data = path.read_bytes()
+                unsealed += not is_sealed(data)
+                segment_id = decode_segment(spooled_payload(data)).segment_id
+            except ChecksumError as e:
+                self._set_aside(path, f"is damaged ({e})")
+                self._counters.damaged += 1
+                continue
             except (CodecError, OSError) as e:
-                # Written by an incompatible version, or damaged on disk: the learner would refuse
+                # Written by an incompatible version, or unreadable: the learner would refuse
                 # it too. Kept aside for a person to look at, not retried forever.
-                bad = path.with_suffix(BAD_SUFFIX)
-                log.error("spool file %s does not decode (%s); moved to %s", path, e, bad.name)
-                os.replace(path, bad)
+                self._set_aside(path, f"does not decode ({e})")
                 continue
             self._pending.setdefault(segment_id, path)
         self._counters.resumed = len(self._pending)
+        if unsealed:
+            log.info("%d spool files in %s were written without a checksum (an older version); sent as they decode", unsealed, self.spool_dir)
         if self._pending:
             log.info("%d segments left in %s by an earlier run; re-sending them", len(self._pending), self.spool_dir)
+
+    def _set_aside(self, path: Path, why: str) -> None:
+        """Move a spool file that must not be sent to ``<name>.bad``, for a person to look at."""
+        bad = path.with_suffix(BAD_SUFFIX)
+        log.error("spool file %s %s; moved to %s and not sent", path, why, bad.name)
+        os.replace(path, bad)
 
     # -- the sending thread -------------------------------------------------------------------
     def _run(self) -> None:
@@ -251,40 +277,64 @@ class SegmentShipper:
                     self._counters.acked += 1
                     self._pending.pop(segment_id, None)
                     self._cond.notify_all()
-                elif outcome == "gone":
+                elif outcome in ("gone", "damaged"):
                     self._pending.pop(segment_id, None)
+                    self._counters.damaged += outcome == "damaged"
                     self._cond.notify_all()
                 else:
                     self._counters.retries += 1
+                    self._counters.disk_full += outcome == "disk-full"
                     if outcome == "refused" and segment_id in self._pending:
                         # A refusal is about this segment: let the others pass while it waits.
                         self._pending.move_to_end(segment_id)
-            if outcome in ("acked", "gone"):
+            if outcome in ("acked", "gone", "damaged"):
                 if state != "ok":
                     log.info("shipper: delivering again (after %d failed tries: %s)", failures, state)
                 state, failures, backoff = "ok", 0, self.settings.backoff_initial_s
                 continue
             failures += 1
             if outcome != state:
-                log.warning(
-                    "shipper: %s (%s); %d segments spooled, retrying with back-off up to %.1f s",
-                    _DESCRIBE[outcome],
-                    detail,
-                    self.pending(),
-                    self.settings.backoff_max_s,
-                )
+                self._say_failing(outcome, detail)
                 state = outcome
+            if outcome == "disk-full":
+                # Space comes back when a person frees it, not in milliseconds: one try per wait.
+                self._wait_backoff(self.settings.disk_full_wait_s, waiting_for_learner=False)
+                continue
             self._wait_backoff(backoff, waiting_for_learner=outcome == "no-learner")
             backoff = min(2 * backoff, self.settings.backoff_max_s)
         log.debug("shipper thread stopped")
 
+    def _say_failing(self, outcome: str, detail: str) -> None:
+        """The one log line of a new kind of failure (the next is logged only when it changes)."""
+        if outcome == "disk-full":
+            log.error(
+                "shipper: the learner's disk is full (%s); %d segments stay in %s, trying again every %.0f s",
+                detail,
+                self.pending(),
+                self.spool_dir,
+                self.settings.disk_full_wait_s,
+            )
+            return
+        log.warning(
+            "shipper: %s (%s); %d segments spooled, retrying with back-off up to %.1f s",
+            _DESCRIBE[outcome],
+            detail,
+            self.pending(),
+            self.settings.backoff_max_s,
+        )
+
     def _send(self, segment_id: str, path: Path) -> tuple[str, str, int]:
         """One try: (outcome, detail, bytes sent)."""
         try:
-            payload = path.read_bytes()
+            payload = spooled_payload(path.read_bytes())
         except FileNotFoundError:
             log.warning("spool file of %r vanished (removed by hand?); forgetting it", segment_id)
             return "gone", "", 0
+        except ChecksumError as e:
+            # Damaged since the spool was opened: sending it would store the damage as good data.
+            with self._cond:
+                self._set_aside(path, f"of {segment_id!r} is damaged ({e})")
+            return "damaged", str(e), 0
         if not _learner_listening(self._querier):
             # Nobody serves ingest: a query would end at once with no reply.
             return "no-learner", f"no queryable on {self.key}", 0
@@ -314,6 +364,8 @@ class SegmentShipper:
                 # An error with no replier is Zenoh's own: the query timed out.
                 if reply.replier_id is None:
                     outcome, detail = "timeout", text
+                elif text.startswith(DISK_FULL_REPLY):
+                    outcome, detail = "disk-full", text.removeprefix(DISK_FULL_REPLY)
                 else:
                     outcome, detail = "refused", text
         return outcome, detail, len(payload)
@@ -332,6 +384,12 @@ class SegmentShipper:
                 return
 
 
+def spooled_payload(data: bytes) -> bytes:
+    """The encoded segment a spool file holds: a sealed record's checked payload, or (an older
+    spool's file, before files were sealed) the bytes as they are; `ChecksumError` if damaged."""
+    return unseal(data) if is_sealed(data) else data
+
+
 def _learner_listening(querier: zenoh.Querier) -> bool:
     """Whether a queryable (the learner's ingest) matches the querier's key."""
     # zenoh 1.10's stub types matching_status as a bool; at run time it is a MatchingStatus.
@@ -345,6 +403,7 @@ _DESCRIBE = {
     "refused": "the learner refused a segment",
     "bad-reply": "the learner's reply is not a valid ack",
     "zenoh-error": "zenoh refused the query",
+    "disk-full": "the learner's disk is full",
     "error": "sending failed",
 }
 

@@ -1,10 +1,11 @@
 """The learner's durable data set and the sampler that draws training batches from it.
 
-`SegmentStore` owns ``<dir>/segments.log`` (e.g. ``runs/<run>/dataset/``): an
-append-only log holding each ingested segment exactly once, written and fsynced
-before `add` returns, so the learner may acknowledge a segment as soon as `add` does.
-`Sampler` indexes the stored segments' steps for the two policies' losses and grows
-as segments arrive. The learner's loop::
+`SegmentStore` owns ``<dir>/segments.log`` and its index ``<dir>/segments.idx`` (e.g.
+``runs/<run>/dataset/``; the format: services/learner/records.py): an append-only log
+holding each ingested segment exactly once, its record and its index entry written
+and fsynced before `add` returns, so the learner may acknowledge a segment as soon as
+`add` does. `Sampler` indexes the stored segments' steps for the two policies' losses
+and grows as segments arrive. The learner's loop::
 
     store = SegmentStore(run_dir / "dataset")      # reloads what earlier runs stored
     sampler = Sampler.from_store(store)
@@ -22,64 +23,81 @@ import fcntl
 import logging
 import mmap
 import os
-import struct
-import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
 
-from common.codec import MAX_MESSAGE_BYTES, decode_segment, encode_segment
-from common.durable import fsync_dir
+from common.codec import decode_segment, encode_segment
+from common.durable import HEADER, DiskFull, disk_full_at, fsync_dir, seal, write_all, write_durably
+from common.durable import RECORD_MAGIC as MAGIC
 from common.segment import Segment
+from services.learner.records import INDEX_NAME, LOG_NAME, LOST, Damage, Scan, scan, stored_entry
 from services.learner.settings import NegativeSampling
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"LFIS"
-HEADER = struct.Struct("<4sQI")
-"""magic, payload length, crc32 of the payload."""
-LOG_NAME = "segments.log"
-MAX_RECORD_PAYLOAD = MAX_MESSAGE_BYTES["segment"]
+__all__ = ["HEADER", "LOG_NAME", "MAGIC", "DatasetError", "NothingToSample", "Sampler", "SegmentStore", "StoreDamaged", "negative_radius", "too_close"]
 
 
 class DatasetError(RuntimeError):
     """The data set cannot be opened or written as asked."""
 
 
+class StoreDamaged(DatasetError):
+    """Acknowledged segments of the data set are unreadable; `damage` says where and which."""
+
+    def __init__(self, message: str, damage: list[Damage]):
+        super().__init__(message)
+        self.damage = damage
+
+
 class SegmentStore:
     """Every segment the learner has ingested, once each, durable.
 
-    On disk, ``<dir>/segments.log`` is a sequence of records ``magic b"LFIS" |
-    payload length, u64 LE | crc32(payload), u32 LE | payload``, the payload being a
-    segment message as the learner received it (`common.codec.encode_segment`'s bytes).
-    `add_payload` (or `add`) appends one record and fsyncs before it returns. Opening scans the log from the start. A record with a bad header or
-    checksum is skipped: the scan resumes at the next offset holding a whole valid
-    record (the magic, an in-bounds length and a matching crc), so a flipped bit in
-    one record's payload or crc costs that record only, and a damaged length field no
-    more, since records are found by their magic and trusted by their crc. If no valid
-    record follows, the bad bytes are a torn tail (a write a crash cut short): the file
-    is truncated to the end of the last good record, so the next append starts on a
-    record boundary. Damage in the middle is left in place and logged on each open,
-    never rewritten, so opening a data set destroys nothing that could still be
-    examined. A record that passes its checksum yet does not decode is no accident of
-    storage but an incompatible writer: opening fails with `DatasetError` rather than
-    train on a silently smaller data set. One process writes a data set at a time (an
-    exclusive ``flock``, released by `close`). Segments are held in memory, fine for
-    this project's data sets (at most ~100k steps).
+    `add_payload` (or `add`) appends one record to the log and fsyncs it, then one
+    entry to the index and fsyncs that, before it returns. Opening scans the log
+    against the index (`services.learner.records.scan`). Bytes past the last
+    acknowledged record that hold no whole record are a torn tail (a write a crash cut
+    short, never acknowledged): the file is truncated there, so the next append starts
+    on a record boundary. A damaged record before that (a flipped bit in a payload, a
+    crc or a length field: records are found by their magic and trusted by their crc)
+    is an acknowledged segment lost, and the open refuses with `StoreDamaged` naming
+    each one: the learner does not start on a data set that lost acknowledged data
+    until a person has looked (`lfi dataset check RUN`) and accepted the loss
+    (`lfi dataset repair RUN`, which is ``accept_loss=True``: each loss is recorded in
+    the index, the damaged bytes stay in place, and later opens report it and go on).
+    Damage is never rewritten, so opening a data set destroys nothing that could still
+    be examined. A record that passes its checksum yet does not decode is no accident
+    of storage but an incompatible writer: opening fails with `DatasetError` rather
+    than train on a silently smaller data set. An index that is missing (a data set
+    from before it), damaged or contradicted by the log is rebuilt from the log.
+    One process writes a data set at a time (an exclusive ``flock``, released by
+    `close`). Segments are held in memory, fine for this project's data sets (at most
+    ~100k steps). A full disk raises `common.durable.DiskFull` from `add` (logged once
+    until a write succeeds again) and leaves nothing of the segment behind.
 
-    ``read_only=True`` opens an existing log for reading (`lfi export`), beside a
-    learner that may still be appending: no lock, nothing truncated or written, and a
-    record that does not decode is skipped like a damaged one instead of failing the
-    open. Either way `problems` holds one line per damaged, torn or skipped stretch.
+    ``read_only=True`` opens an existing log for reading (`lfi export`, `lfi dataset
+    check`), beside a learner that may still be appending: no lock, nothing truncated
+    or written, damage is reported rather than refused, and a record that does not
+    decode is skipped like a damaged one instead of failing the open. Either way
+    `problems` holds one line per damaged, torn or skipped stretch of the log, `damage`
+    the damaged acknowledged stretches and `index_problems` what is wrong with the index.
     """
 
-    def __init__(self, path: str | os.PathLike, read_only: bool = False):
+    def __init__(self, path: str | os.PathLike, read_only: bool = False, accept_loss: bool = False):
         self.path = Path(path)
         self.log_path = self.path / LOG_NAME
+        self.index_path = self.path / INDEX_NAME
         self.read_only = read_only
         self.problems: list[str] = []  # one line per stretch of the log with no usable segment
+        self.damage: list[Damage] = []
+        self.index_problems: list[str] = []
+        self._found_at: list[tuple[int, str]] = []  # (offset, line) of each problem, for `problems` in the log's order
         self._fd: int | None = None
+        self._index_fd: int | None = None
+        self._index_end = 0
+        self._disk_full = False
         if read_only:
             if not self.log_path.is_file():
                 raise DatasetError(f"{self.log_path} does not exist: no data set there")
@@ -89,7 +107,7 @@ class SegmentStore:
         self._segments: dict[str, Segment] = {}
         self._labelled = 0
         try:
-            self._end = self._load()
+            self._end = self._load(accept_loss)
         except BaseException:
             self.close()
             raise
@@ -157,7 +175,7 @@ class SegmentStore:
         seg = decode_segment(payload)  # read-only views of payload: exactly what a reopen gives back
         if self._is_duplicate(seg):
             return self._segments[seg.segment_id], False
-        self._append(payload)
+        self._append(payload, seg.segment_id)
         self._remember(seg)
         return seg, True
 
@@ -175,24 +193,45 @@ class SegmentStore:
             log.warning("%s: segment %r re-sent with different content; keeping the stored one", self.log_path, seg.segment_id)
         return True
 
-    def _append(self, payload: bytes) -> None:
-        record = HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
-        fd = self._fd
-        assert fd is not None, "_is_duplicate checked the store is open"
+    def _append(self, payload: bytes, segment_id: str) -> None:
+        """The record, fsynced, then its index entry, fsynced: once both are on disk the segment is acknowledged."""
+        fd, index_fd = self._fd, self._index_fd
+        assert fd is not None and index_fd is not None, "_is_duplicate checked the store is open"
+        entry = stored_entry(self._end, payload, segment_id).sealed()
         try:
-            _write_all(fd, record, self._end)
-            os.fsync(fd)
-        except BaseException:
+            with disk_full_at(self.log_path):
+                write_all(fd, seal(payload), self._end)
+                os.fsync(fd)
+            with disk_full_at(self.index_path):
+                write_all(index_fd, entry, self._index_end)
+                os.fsync(index_fd)
+        except BaseException as e:
             # A partial record would be recovered as a torn tail on reopen, but cutting
             # it here keeps appends after a transient failure on record boundaries.
-            try:
-                os.ftruncate(fd, self._end)
-            except OSError:
-                log.exception("%s: could not cut a failed write back to offset %d", self.log_path, self._end)
+            self._cut_back(fd, self._end, self.log_path)
+            self._cut_back(index_fd, self._index_end, self.index_path)
+            if isinstance(e, DiskFull) and not self._disk_full:
+                log.error("%s: segments are refused until there is room; the actors keep them in their spools", e)
+            self._disk_full |= isinstance(e, DiskFull)
             raise
-        self._end += len(record)
+        if self._disk_full:
+            log.info("%s: there is room again; storing segments", self.log_path)
+            self._disk_full = False
+        self._end += HEADER.size + len(payload)
+        self._index_end += len(entry)
+
+    @staticmethod
+    def _cut_back(fd: int, offset: int, path: Path) -> None:
+        try:
+            os.ftruncate(fd, offset)
+        except OSError:
+            log.exception("%s: could not cut a failed write back to offset %d", path, offset)
 
     def close(self) -> None:
+        index_fd = getattr(self, "_index_fd", None)
+        if index_fd is not None:
+            os.close(index_fd)
+            self._index_fd = None
         fd = getattr(self, "_fd", None)  # also from __del__ after a failed __init__
         if fd is not None:
             os.close(fd)  # releases the flock
@@ -212,92 +251,110 @@ class SegmentStore:
         self._segments[seg.segment_id] = seg
         self._labelled += seg.n_labelled
 
-    def _load(self) -> int:
-        """Scan the log into memory; return the offset where the next record goes."""
+    def _load(self, accept_loss: bool) -> int:
+        """Scan the log and the index into memory; return the offset where the next record goes."""
         fd = self._fd
         assert fd is not None, "__init__ opens the log before it loads it"
         size = os.fstat(fd).st_size
+        index = self._read_index()
         if size == 0:
-            return 0
-        pos, torn_at, skipped = 0, None, 0
-        with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
-            while pos < size:
-                payload, why = _record_at(mm, pos, size)
-                if payload is not None:
-                    if not self._load_record(payload, pos):
-                        skipped += HEADER.size + len(payload)
-                    pos += HEADER.size + len(payload)
-                    continue
-                nxt = _next_record(mm, pos + 1, size)
-                if nxt is None:
-                    torn_at = pos
-                    self._problem(f"torn tail at offset {pos} ({why}): {size - pos} bytes {'left in place' if self.read_only else 'cut'}")
-                    break
-                self._problem(f"damaged record at offset {pos} ({why}): skipped {nxt - pos} bytes to the next record")
-                skipped += nxt - pos
-                pos = nxt
-        if torn_at is not None and not self.read_only:
-            os.ftruncate(fd, torn_at)
-            os.fsync(fd)
-            size = torn_at
+            found = Scan(has_index=index is not None)
+        else:
+            with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
+                found = scan(mm, index)
+        self._report(found, accept_loss)
+        ids = self._load_records(found)
+        self.problems = [line for _, line in sorted(self._found_at)]
+        for line in self.problems:
+            log.warning("%s: %s", self.log_path, line)
+        if not self.read_only:
+            if found.torn_at is not None:
+                os.ftruncate(fd, found.torn_at)
+                os.fsync(fd)
+                size = found.torn_at
+            self._write_index(found, ids, accept_loss)
+        skipped = sum(d.end - d.offset for d in found.damage)
         log.info("%s: %d segments, %d labelled steps%s", self.log_path, len(self), self._labelled, f", {skipped} damaged bytes skipped" if skipped else "")
         return size
 
-    def _load_record(self, payload: bytes, pos: int) -> bool:
-        """Keep the record's segment; False if it is skipped (read-only, and it does not decode)."""
+    def _read_index(self) -> bytes | None:
+        try:
+            return self.index_path.read_bytes()
+        except FileNotFoundError:
+            return None
+
+    def _load_records(self, found: Scan) -> dict[int, str]:
+        """Keep each record's segment; the segment id at each offset whose record decodes."""
+        ids: dict[int, str] = {}
+        for pos, payload in found.records:
+            seg = self._load_record(payload, pos)
+            if seg is not None:
+                ids[pos] = seg.segment_id
+        return ids
+
+    def _load_record(self, payload: bytes, pos: int) -> Segment | None:
+        """The record's segment, kept; None if it is skipped (read-only, and it does not decode)."""
         try:
             seg = decode_segment(payload)
         except ValueError as e:
             why = f"record at offset {pos} passes its checksum but does not decode ({e})"
             if not self.read_only:
                 raise DatasetError(f"{self.log_path}: {why}; was it written by an incompatible version?") from e
-            self._problem(f"{why}: skipped {HEADER.size + len(payload)} bytes")
-            return False
+            self._problem(pos, f"{why}: skipped {HEADER.size + len(payload)} bytes")
+            return None
         if seg.segment_id in self._segments:
             log.warning("%s: segment %r stored twice (offset %d); keeping the first", self.log_path, seg.segment_id, pos)
-            return True
+            return seg
         self._remember(seg)
-        return True
+        return seg
 
-    def _problem(self, line: str) -> None:
-        self.problems.append(line)
-        log.warning("%s: %s", self.log_path, line)
+    def _report(self, found: Scan, accept_loss: bool) -> None:
+        """Say what is wrong; refuse a writable open on damage no person has accepted."""
+        self.damage, self.index_problems = found.damage, list(found.index_problems)
+        refused = [d for d in found.damage if not d.accepted]
+        if refused and not self.read_only and not accept_loss:
+            raise StoreDamaged(self._refusal(refused), refused)
+        for d in found.damage:
+            self._problem(d.offset, d.describe())
+        if found.torn_at is not None:
+            state = "left in place" if self.read_only else "cut"
+            self._problem(found.torn_at, f"torn tail at offset {found.torn_at} ({found.torn_why}): never acknowledged, {state}")
+        for line in found.index_problems:
+            log.warning("%s: %s", self.index_path, line)
 
+    def _refusal(self, refused: list[Damage]) -> str:
+        run = self.path.parent.name if self.path.name == "dataset" else str(self.path)
+        lines = "; ".join(d.describe() for d in refused)
+        return (
+            f"{self.log_path}: {len(refused)} stretch(es) of acknowledged segments are damaged: {lines}. The learner does not "
+            f"start on a data set that lost acknowledged segments: `lfi dataset check {run}` lists the damage, "
+            f"`lfi dataset repair {run}` records it as lost (the bytes stay in place) so that the learner can start without them"
+        )
 
-def _record_at(mm: mmap.mmap, pos: int, size: int) -> tuple[bytes | None, str]:
-    """The payload of a whole, valid record at ``pos``, or None and why not."""
-    if size - pos < HEADER.size:
-        return None, f"{size - pos} bytes, shorter than a header"
-    magic, length, crc = HEADER.unpack_from(mm, pos)
-    if magic != MAGIC:
-        return None, "bad magic"
-    if length > MAX_RECORD_PAYLOAD:
-        return None, f"length {length} over the cap"
-    start = pos + HEADER.size
-    if start + length > size:
-        return None, f"length {length} runs past the end of the file"
-    payload = mm[start : start + length]
-    if zlib.crc32(payload) != crc:
-        return None, "checksum mismatch"
-    return payload, ""
+    def _write_index(self, found: Scan, ids: dict[int, str], accept_loss: bool) -> None:
+        """Bring the index up to date with the log: rebuilt whole, or only the missing entries appended."""
+        lost = [d.lost_entry() for d in found.damage if not d.accepted] if accept_loss else []
+        missing = [pos for pos in found.unindexed if pos in ids]
+        if not found.has_index or found.index_problems or lost:
+            kept = [e for e in found.entries if e.kind == LOST]  # a person's decisions
+            entries = kept + lost + [stored_entry(pos, payload, ids[pos]) for pos, payload in found.records if pos in ids]
+            write_durably(self.index_path, b"".join(e.sealed() for e in entries))
+            if found.has_index or found.records:
+                log.warning("%s: index rebuilt from the log (%d entries)", self.index_path, len(entries))
+            for entry in lost:
+                log.warning("%s: %d bytes at offset %d recorded as lost (segments: %s)", self.log_path, entry.length, entry.offset, entry.text or "unknown")
+            missing = []
+        self._index_fd = os.open(self.index_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        self._index_end = os.fstat(self._index_fd).st_size
+        if missing:  # records fsynced whose entries a crash kept from the index: never acknowledged, kept all the same
+            payloads = dict(found.records)
+            data = b"".join(stored_entry(pos, payloads[pos], ids[pos]).sealed() for pos in missing)
+            write_all(self._index_fd, data, self._index_end)
+            os.fsync(self._index_fd)
+            self._index_end += len(data)
 
-
-def _next_record(mm: mmap.mmap, start: int, size: int) -> int | None:
-    """The first offset at or after ``start`` where a valid record begins."""
-    while True:
-        pos = mm.find(MAGIC, start, size)
-        if pos < 0:
-            return None
-        if _record_at(mm, pos, size)[0] is not None:
-            return pos
-        start = pos + 1
-
-
-def _write_all(fd: int, data: bytes, offset: int) -> None:
-    view = memoryview(data)
-    while view:
-        n = os.pwrite(fd, view, offset)
-        view, offset = view[n:], offset + n
+    def _problem(self, offset: int, line: str) -> None:
+        self._found_at.append((offset, line))
 
 
 # -- sampling ------------------------------------------------------------------------------

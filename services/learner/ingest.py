@@ -35,6 +35,7 @@ import zenoh
 
 from common import keys
 from common.codec import MAX_MESSAGE_BYTES, CodecError, encode_ack
+from common.durable import DISK_FULL_REPLY, DiskFull
 from common.segment import Segment
 from services.learner.dataset import SegmentStore
 
@@ -57,7 +58,7 @@ class IngestCounters:
     rejected: int = 0
     """Payloads refused with an error reply (missing, oversized, not a valid segment)."""
     failed: int = 0
-    """Valid segments the store could not write (an OSError); the actor retries them."""
+    """Valid segments the store could not write (an OSError; a full disk is answered "disk full: ..."); the actor retries them."""
 
 
 class IngestServer:
@@ -122,6 +123,11 @@ class IngestServer:
             segment, added = store.add_payload(payload.to_bytes())
         except CodecError as e:
             self._reject(query, str(e))
+            return None
+        except DiskFull as e:
+            # Its own reply, which actors wait out rather than retry at once; the store logs it once.
+            self._counters.failed += 1
+            _send(query.reply_err, f"{DISK_FULL_REPLY}{e}"[:500].encode())
             return None
         except OSError as e:
             self._counters.failed += 1

@@ -1,7 +1,9 @@
-"""The learner's data set (durability, dedup, recovery from torn and damaged records) and its sampler."""
+"""The learner's data set (durability, dedup, torn writes cut, damage of acknowledged segments refused and named) and its sampler."""
 
 import dataclasses
+import errno
 import logging
+import os
 import struct
 import zlib
 
@@ -10,9 +12,11 @@ import numpy as np
 import pytest
 
 from common.codec import CodecError, encode_segment
+from common.durable import DiskFull
 from common.segment import Segment
-from factories import STACK, H, W, make_segment, record_offsets
-from services.learner.dataset import HEADER, LOG_NAME, MAGIC, DatasetError, NothingToSample, Sampler, SegmentStore, negative_radius, too_close
+from factories import STACK, H, W, fill_disk, make_segment, record_offsets
+from services.learner.dataset import HEADER, LOG_NAME, MAGIC, DatasetError, NothingToSample, Sampler, SegmentStore, StoreDamaged, negative_radius, too_close
+from services.learner.records import INDEX_NAME
 
 
 def fill(path, n: int) -> list[Segment]:
@@ -80,39 +84,55 @@ def test_invalid_segment_is_refused_and_nothing_written(tmp_path):
         assert len(store) == 0 and (tmp_path / LOG_NAME).stat().st_size == 0
 
 
+def torn_write(log_path, seg: Segment, keep: int) -> bytes:
+    """What a crash mid-`add` leaves: the first `keep` bytes of seg's record after the log's end, and no index entry."""
+    record = HEADER.pack(MAGIC, len(payload := encode_segment(seg)), zlib.crc32(payload)) + payload
+    with open(log_path, "ab") as f:
+        f.write(record[:keep])
+    return record
+
+
 @pytest.mark.parametrize("cut", ["mid_payload", "mid_header", "zeros_appended"])
 def test_torn_tail_is_cut_and_later_appends_survive(tmp_path, caplog, cut):
-    segs = fill(tmp_path, 5)
+    segs = fill(tmp_path, 4)
     log_path = tmp_path / LOG_NAME
-    offsets = record_offsets(log_path)
-    data = log_path.read_bytes()
+    size = log_path.stat().st_size
     if cut == "mid_payload":
-        torn, keep = data[: offsets[4] + HEADER.size + 40], 4
+        torn_write(log_path, make_segment(4), HEADER.size + 40)
     elif cut == "mid_header":
-        torn, keep = data[: offsets[4] + 7], 4
+        torn_write(log_path, make_segment(4), 7)
     else:  # some file systems leave zeros where a crash cut a write short
-        torn, keep = data + bytes(300), 5
-    log_path.write_bytes(torn)
+        with open(log_path, "ab") as f:
+            f.write(bytes(300))
     with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
-        assert store.ids() == [s.segment_id for s in segs[:keep]]
-        assert log_path.stat().st_size == offsets[keep]
-        assert "torn tail" in caplog.text
+        assert store.ids() == [s.segment_id for s in segs]
+        assert log_path.stat().st_size == size
+        assert f"torn tail at offset {size}" in caplog.text and "never acknowledged, cut" in caplog.text
         new = make_segment(77)
         assert store.add(new)
     caplog.clear()
     with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
-        assert store.ids() == [s.segment_id for s in segs[:keep]] + [new.segment_id]
+        assert store.ids() == [s.segment_id for s in segs] + [new.segment_id]
         assert store.get(new.segment_id).equals(new)
         assert caplog.text == ""
 
 
-@pytest.mark.parametrize("where", ["crc", "payload", "length", "magic"])
-def test_damaged_middle_record_is_skipped_and_the_rest_kept(tmp_path, caplog, where):
-    segs = fill(tmp_path, 5)
-    log_path = tmp_path / LOG_NAME
-    offsets = record_offsets(log_path)
-    data = bytearray(log_path.read_bytes())
-    at = offsets[2]
+def test_a_record_whose_index_entry_a_crash_kept_out_is_kept_and_indexed(tmp_path, caplog):
+    segs = fill(tmp_path, 3)
+    index = tmp_path / INDEX_NAME
+    entries = index.read_bytes()
+    torn_write(tmp_path / LOG_NAME, make_segment(3), 10**9)  # the whole record, fsynced; the crash came before its entry
+    with SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs] + [make_segment(3).segment_id]
+    assert index.stat().st_size > len(entries) and index.read_bytes().startswith(entries)
+    index.write_bytes(index.read_bytes()[:-9])  # and a crash in the middle of an entry
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert len(store) == 4 and "index rebuilt from the log (4 entries)" in caplog.text
+    assert index.read_bytes()[: len(entries)] == entries
+
+
+def flip(path, at: int, where: str) -> None:
+    data = bytearray(path.read_bytes())
     if where == "crc":
         data[at + 12] ^= 0xFF
     elif where == "payload":
@@ -121,19 +141,137 @@ def test_damaged_middle_record_is_skipped_and_the_rest_kept(tmp_path, caplog, wh
         struct.pack_into("<Q", data, at + 4, 10**6)  # runs past the end
     else:
         data[at : at + 4] = b"XXXX"
-    log_path.write_bytes(bytes(data))
-    expect = [s.segment_id for i, s in enumerate(segs) if i != 2]
-    for _ in range(2):  # the damage stays in place, and is reported again on each open
-        caplog.clear()
-        with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
-            assert store.ids()[:4] == expect
-            assert all(store.get(i).equals(s) for i, s in zip(expect, [s for j, s in enumerate(segs) if j != 2]))
-            assert f"damaged record at offset {at}" in caplog.text
-            assert log_path.stat().st_size == len(data) + (0 if len(store) == 4 else HEADER.size + len(encode_segment(segs[2])))
-            if len(store) == 4:
-                assert store.add(segs[2])  # re-sent by its actor: stored at the end
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("record", [2, 4])
+@pytest.mark.parametrize("where", ["crc", "payload", "length", "magic"])
+def test_a_damaged_acknowledged_record_stops_the_learner_and_is_named(tmp_path, where, record):
+    """Record 4 is the last: before the index, damage there read as a torn tail and was cut silently."""
+    segs = fill(tmp_path, 5)
+    log_path = tmp_path / LOG_NAME
+    at = record_offsets(log_path)[record]
+    flip(log_path, at, where)
+    before = (log_path.read_bytes(), (tmp_path / INDEX_NAME).read_bytes())
+    for _ in range(2):  # refused on every open, nothing changed on disk
+        with pytest.raises(StoreDamaged, match=f"damaged record at offset {at} .*acknowledged segment '{segs[record].segment_id}' unreadable") as refused:
+            SegmentStore(tmp_path)
+        assert [d.ids for d in refused.value.damage] == [[segs[record].segment_id]]
+        assert "lfi dataset repair" in str(refused.value)
+        assert (log_path.read_bytes(), (tmp_path / INDEX_NAME).read_bytes()) == before
+    with SegmentStore(tmp_path, read_only=True) as store:  # export and check still read the rest
+        assert store.ids() == [s.segment_id for i, s in enumerate(segs) if i != record]
+        assert [d.ids for d in store.damage] == [[segs[record].segment_id]] and not store.damage[0].accepted
+
+
+def test_an_accepted_loss_is_recorded_reported_and_only_that_damage_is_accepted(tmp_path, caplog):
+    segs = fill(tmp_path, 5)
+    log_path = tmp_path / LOG_NAME
+    offsets = record_offsets(log_path)
+    flip(log_path, offsets[1], "payload")
+    with SegmentStore(tmp_path, accept_loss=True) as store:
+        assert len(store) == 4 and store.damage[0].ids == [segs[1].segment_id]
+    log_bytes = log_path.read_bytes()
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:  # the learner starts now
+        assert store.ids() == [s.segment_id for i, s in enumerate(segs) if i != 1]
+        assert f"damaged record at offset {offsets[1]}" in caplog.text and "accepted as lost" in caplog.text
+        assert store.add(make_segment(9))
+    assert log_path.read_bytes()[: len(log_bytes)] == log_bytes  # the damaged bytes stay in place
+    flip(log_path, offsets[3], "crc")  # new damage is not covered by the old acceptance
+    with pytest.raises(StoreDamaged, match=f"offset {offsets[3]}") as refused:
+        SegmentStore(tmp_path)
+    assert [d.ids for d in refused.value.damage] == [[segs[3].segment_id]]
+
+
+def test_a_log_cut_short_after_the_acknowledgement_is_refused(tmp_path):
+    segs = fill(tmp_path, 4)
+    log_path = tmp_path / LOG_NAME
+    offsets = record_offsets(log_path)
+    log_path.write_bytes(log_path.read_bytes()[: offsets[2] + HEADER.size + 3])
+    with pytest.raises(StoreDamaged, match="the log ends at") as refused:
+        SegmentStore(tmp_path)
+    assert refused.value.damage[0].ids == [segs[2].segment_id, segs[3].segment_id]
+
+
+def test_a_store_from_before_the_index_opens_and_gets_one(tmp_path, caplog):
+    segs = fill(tmp_path, 5)
+    (tmp_path / INDEX_NAME).unlink()
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs] and "index rebuilt from the log (5 entries)" in caplog.text
+    assert (tmp_path / INDEX_NAME).stat().st_size == sum(1 for _ in range(5)) * (HEADER.size + 21) + sum(len(s.segment_id) for s in segs)
+    (tmp_path / INDEX_NAME).unlink()
+    flip(tmp_path / LOG_NAME, record_offsets(tmp_path / LOG_NAME)[2], "payload")
+    with pytest.raises(StoreDamaged, match="acknowledged data unreadable"):  # a middle record was acknowledged: its successor was written after
+        SegmentStore(tmp_path)
+
+
+def test_a_damaged_index_is_rebuilt_and_nothing_is_lost(tmp_path, caplog):
+    segs = fill(tmp_path, 5)
+    index = tmp_path / INDEX_NAME
+    good = index.read_bytes()
+    flip(index, len(good) // 2, "payload")  # an entry's bytes, whichever it is
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs]
+        assert "index rebuilt from the log (5 entries)" in caplog.text
+    assert index.read_bytes() == good
+
+
+def test_add_fsyncs_the_record_then_the_index_entry_before_it_returns(tmp_path, monkeypatch):
     with SegmentStore(tmp_path) as store:
-        assert sorted(store.ids()) == sorted(s.segment_id for s in segs)
+        synced = []
+        real = os.fsync
+        monkeypatch.setattr(os, "fsync", lambda fd: synced.append(os.readlink(f"/proc/self/fd/{fd}")) or real(fd))
+        assert store.add(make_segment(0))
+        assert [os.path.basename(p) for p in synced] == [LOG_NAME, INDEX_NAME]
+        assert not store.add(make_segment(0)) and len(synced) == 2  # a duplicate writes nothing
+
+
+def big_segment(i: int) -> Segment:
+    return make_segment(i, n=5, hw=(60, 60))  # about 25 KB
+
+
+def test_a_full_disk_refuses_segments_leaves_nothing_behind_and_says_so_once(small_disk, caplog):
+    ballast = fill_disk(small_disk, leave=100_000)
+    stored = []
+    with caplog.at_level(logging.INFO), SegmentStore(small_disk / "ds") as store:
+        for i in range(10):
+            try:
+                store.add(big_segment(i))
+                stored.append(big_segment(i).segment_id)
+            except DiskFull as e:
+                assert str(e).startswith(f"disk full at {small_disk / 'ds'}")
+        assert 1 <= len(stored) <= 5, "the disk holds a few of them, not all ten"
+        assert caplog.text.count("disk full at") == 1  # one error, not one per segment
+        assert (small_disk / "ds" / LOG_NAME).stat().st_size == sum(HEADER.size + len(encode_segment(big_segment(i))) for i in range(len(stored)))
+        ballast.unlink()
+        assert store.add(big_segment(10)) and "there is room again" in caplog.text
+    with SegmentStore(small_disk / "ds") as store:
+        assert store.ids() == [*stored, big_segment(10).segment_id] and store.problems == []
+
+
+@pytest.mark.parametrize("failing", [1, 2])
+def test_a_write_refused_for_space_is_cut_back_in_both_files(tmp_path, monkeypatch, failing):
+    """Fault injection at the write (no mount needed): the log's write (1) or the index's (2) hits ENOSPC."""
+    with SegmentStore(tmp_path) as store:
+        store.add(make_segment(0))
+        sizes = ((tmp_path / LOG_NAME).stat().st_size, (tmp_path / INDEX_NAME).stat().st_size)
+        calls, real = [], os.pwrite
+
+        def pwrite(fd, data, offset):
+            calls.append(fd)
+            if len(calls) == failing:
+                real(fd, bytes(data)[:10], offset)  # part of it went to disk first
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real(fd, data, offset)
+
+        monkeypatch.setattr(os, "pwrite", pwrite)
+        with pytest.raises(DiskFull, match=f"disk full at {tmp_path / (LOG_NAME if failing == 1 else INDEX_NAME)}"):
+            store.add(make_segment(1))
+        assert ((tmp_path / LOG_NAME).stat().st_size, (tmp_path / INDEX_NAME).stat().st_size) == sizes and len(store) == 1
+        monkeypatch.setattr(os, "pwrite", real)
+        assert store.add(make_segment(1))
+    with SegmentStore(tmp_path) as store:
+        assert len(store) == 2 and store.problems == [] and store.index_problems == []
 
 
 def test_checksummed_record_that_does_not_decode_stops_the_open(tmp_path):

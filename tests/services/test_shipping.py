@@ -7,8 +7,10 @@ learner, a re-sent spool, garbage on the ingest key).
 """
 
 import collections
+import logging
 import shutil
 import threading
+import time
 
 import pytest
 import zenoh
@@ -16,7 +18,8 @@ import zenoh
 from common import keys
 from common.bus import open_session
 from common.codec import CodecError, encode_ack, encode_segment
-from factories import log_records, make_segment, record_offsets
+from common.durable import DiskFull, seal
+from factories import fill_disk, log_records, make_segment, record_offsets
 from services.actor.shipper import SPOOL_SUFFIX, SegmentShipper, ShipperSettings, SpoolError, spool_name
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
 from services.learner.ingest import IngestServer
@@ -184,6 +187,7 @@ def test_a_spool_sent_twice_is_stored_once_and_acked_twice(actor_session, learne
             assert b.counters.resumed == 8
             assert b.wait_empty(timeout=10)
             assert b.counters.acked == 8
+        assert wait_until(lambda: len(learner.seen) == 16, timeout=5)  # on_segment runs just after the ack is sent
         ingest = learner.server.counters
         assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segments)
         assert sorted(learner.seen) == sorted([(s.segment_id, True) for s in segments] + [(s.segment_id, False) for s in segments])
@@ -297,6 +301,93 @@ def test_a_refused_segment_does_not_hold_up_the_others(actor_session, learner_se
     assert spooled(tmp_path / "spool") == [tmp_path / "spool" / spool_name(poison.segment_id)]
 
 
+def flip_payload_byte(path, at: int = 100) -> None:
+    data = bytearray(path.read_bytes())
+    data[HEADER.size + at] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_a_damaged_spool_file_is_set_aside_and_never_sent(actor_session, learner_session, tmp_path, caplog):
+    spool, segs = tmp_path / "spool", [make_segment(i) for i in range(5)]
+    with SegmentShipper(actor_session, RUN, spool, FAST, start=False) as shipper:
+        for seg in segs:
+            shipper.ship(seg)
+    flip_payload_byte(spool / spool_name(segs[1].segment_id))  # a flipped bit: still decodes, as good-looking data
+    (spool / spool_name(segs[2].segment_id)).write_bytes((spool / spool_name(segs[2].segment_id)).read_bytes()[:-7])
+    with caplog.at_level(logging.ERROR, logger="services.actor.shipper"), LearnerLoop(learner_session, tmp_path / "dataset") as learner:
+        with SegmentShipper(actor_session, RUN, spool, FAST) as shipper:
+            assert shipper.counters.resumed == 3
+            for_later = make_segment(9)
+            shipper.ship(for_later)
+            flip_payload_byte(spool / spool_name(for_later.segment_id))  # damaged after the start, before its send
+            assert shipper.wait_empty(timeout=10)
+            counters = shipper.counters
+        assert learner.store.ids() == [segs[i].segment_id for i in (0, 3, 4)]
+    assert (counters.damaged, counters.acked, counters.retries) == (3, 3, 0)
+    assert sorted(p.name for p in spool.glob("*.bad")) == sorted(spool_name(s.segment_id)[:-4] + ".bad" for s in (segs[1], segs[2], for_later))
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 3 and sum("checksum mismatch" in e for e in errors) == 2 and sum("payload bytes, the file holds" in e for e in errors) == 1
+
+
+def test_spool_files_from_before_checksums_are_still_sent(actor_session, learner_session, tmp_path, caplog):
+    spool, segs = tmp_path / "spool", [make_segment(i) for i in range(3)]
+    spool.mkdir()
+    for seg in segs:
+        (spool / spool_name(seg.segment_id)).write_bytes(encode_segment(seg))  # how spool files were written before
+    with caplog.at_level(logging.INFO, logger="services.actor.shipper"), LearnerLoop(learner_session, tmp_path / "dataset") as learner:
+        with SegmentShipper(actor_session, RUN, spool, FAST) as shipper:
+            assert shipper.wait_empty(timeout=10)
+        assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segs)
+    assert "3 spool files" in caplog.text and "without a checksum" in caplog.text
+
+
+def big_segment(i: int):
+    return make_segment(i, n=5, hw=(60, 60))  # about 25 KB
+
+
+def test_a_learner_with_a_full_disk_makes_actors_wait_not_storm(actor_session, learner_session, small_disk, tmp_path, caplog):
+    """The learner's data set on a real 1 MiB file system, filled: a distinct reply, a slow and logged retry, nothing lost."""
+    ballast = fill_disk(small_disk, leave=100_000)
+    settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.1, disk_full_wait_s=0.5)
+    segs = [big_segment(i) for i in range(10)]
+    with caplog.at_level(logging.INFO), LearnerLoop(learner_session, small_disk / "dataset") as learner:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings) as shipper:
+            assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
+            for seg in segs:
+                shipper.ship(seg)
+            assert wait_until(lambda: shipper.counters.disk_full >= 1, timeout=10)
+            before, stored = shipper.counters.sent, len(learner.store)
+            time.sleep(2.0)
+            tries = shipper.counters.sent - before
+            assert tries <= 2.0 / 0.5 + 1, f"{tries} tries in 2 s: a retry storm"  # the ordinary back-off would make 20
+            assert len(spooled(tmp_path / "spool")) == shipper.pending() == 10 - stored
+            ballast.unlink()
+            assert shipper.wait_empty(timeout=15)
+            counters = shipper.counters
+        assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segs)
+    assert log_records(small_disk / "dataset") == 10 and spooled(tmp_path / "spool") == []
+    actor_errors = [r.getMessage() for r in caplog.records if r.name == "services.actor.shipper" and r.levelname == "ERROR"]
+    assert len(actor_errors) == 1 and "the learner's disk is full (disk full at" in actor_errors[0]
+    assert sum("disk full at" in r.getMessage() for r in caplog.records if r.name == "services.learner.dataset") == 1
+    assert counters.retries == counters.disk_full >= 1 and counters.acked == 10
+
+
+def test_the_actors_own_full_disk_says_where_and_spools_nothing_partial(actor_session, small_disk):
+    spool = small_disk / "spool"
+    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+        ballast = fill_disk(small_disk, leave=60_000)
+        shipped = 0
+        with pytest.raises(DiskFull, match=f"^disk full at {spool} "):
+            for i in range(10):
+                shipper.ship(big_segment(i))
+                shipped += 1
+        assert 1 <= shipped <= 3 and shipper.pending() == shipped == len(spooled(spool))
+        assert not list(spool.glob(".*.tmp"))
+        ballast.unlink()
+        shipper.ship(big_segment(shipped))
+        assert shipper.pending() == shipped + 1
+
+
 # -- the spool alone (no learner) -------------------------------------------------------------
 
 
@@ -310,7 +401,7 @@ def test_the_spool_is_durable_files_named_by_hash(actor_session, tmp_path):
         assert shipper.pending() == 3
         assert shipper.counters.shipped == 4
     assert spooled(spool) == sorted(spool / spool_name(s.segment_id) for s in segs)
-    assert (spool / spool_name(segs[1].segment_id)).read_bytes() == encode_segment(segs[1])
+    assert (spool / spool_name(segs[1].segment_id)).read_bytes() == seal(encode_segment(segs[1]))  # one checksummed record
     assert not list(spool.glob(".*.tmp"))
 
 
