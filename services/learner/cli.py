@@ -22,6 +22,9 @@ def learner_command(
     from common.process import stop_on_signals
 
     setup_logging("learner", "main")
+    from common.durable import DiskFull
+    from services.learner.checkpoints import CheckpointError
+    from services.learner.dataset import DatasetError
     from services.learner.run import format_summary
     from services.learner.service import LearnerService
 
@@ -29,9 +32,12 @@ def learner_command(
     with bus.open_session(settings.bus.options()) as session:
         try:
             service = LearnerService(session, settings, resume=resume)
-        except FileExistsError as e:
+        except (FileExistsError, DatasetError, CheckpointError) as e:  # what a person must look at before the run goes on
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from e
+        except DiskFull as e:
+            typer.echo(f"error: {e}: free some space and start the learner again with --resume", err=True)
+            raise typer.Exit(1) from e
         service.stop = stop
         lines = service.run()
     typer.echo(format_summary(lines))

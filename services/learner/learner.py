@@ -44,6 +44,7 @@ from common.models import build_model
 from common.segment import Segment
 from common.weights import to_named_tensors
 from services.learner.batches import BatchRecipe, Prefetcher, draw_batch
+from services.learner.checkpoints import LATEST, load_latest, save_checkpoint
 from services.learner.dataset import Sampler, SegmentStore
 from services.learner.device import (
     autocast,
@@ -165,9 +166,9 @@ class Learner:
 
     # -- checkpoints ---------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> Path:
-        """Write a checkpoint of everything training depends on; returns its path."""
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
+        """Write a checkpoint of everything training depends on and keep the newest `checkpoints_kept`; returns its path.
+
+        Raises `common.durable.DiskFull` if there is no room for it (the previous checkpoint stays the latest)."""
         state = {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -180,23 +181,17 @@ class Learner:
             "policy": str(self.settings.policy),  # a plain string: a weights-only load refuses an enum
             "last_terms": dict(self.last_terms),
         }
-        path = directory / f"learner-v{self.version}.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        os.replace(_symlink_tmp(directory, path.name), directory / "latest.pt")
-        return path
+        return save_checkpoint(directory, self.version, state, keep=self.settings.checkpoints_kept)
 
     def restore(self, directory: str | os.PathLike) -> bool:
-        """Load the latest checkpoint in `directory`, if there is one."""
-        path = Path(directory) / "latest.pt"
-        if not path.exists():
+        """Load the latest checkpoint in `directory`; False if there is none at all.
+
+        Raises `services.learner.checkpoints.CheckpointError` for one that cannot be
+        resumed from (latest.pt dangling or missing, a checkpoint damaged)."""
+        state = load_latest(directory)
+        if state is None:
             return False
-        # weights_only: a checkpoint is data (tensors, numbers, strings), never code.
-        # map_location: a checkpoint written on a GPU opens on a machine without one.
-        state = torch.load(path, weights_only=True, map_location="cpu")
+        path = Path(directory) / LATEST
         if state["policy"] != self.settings.policy:
             raise ValueError(f"checkpoint {path} is of a {state['policy']} policy, not {self.settings.policy}")
         self.model.load_state_dict(state["model"])
@@ -254,15 +249,6 @@ def canonical_sampler(store: SegmentStore) -> Sampler:
     Batches then depend on which segments arrived, not on the order they arrived in,
     so a learner fed over the bus trains exactly as one fed in process."""
     return Sampler(sorted(store.segments(), key=lambda seg: (seg.actor_id, seg.episode, int(seg.steps[0]))))
-
-
-def _symlink_tmp(directory: Path, target: str) -> Path:
-    """A fresh symlink to `target`, ready to be renamed over latest.pt (atomic switch)."""
-    tmp = directory / "latest.pt.tmp"
-    if tmp.is_symlink() or tmp.exists():
-        tmp.unlink()
-    tmp.symlink_to(target)
-    return tmp
 
 
 def _bit_generator_state(rng: np.random.Generator) -> dict:

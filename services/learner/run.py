@@ -19,6 +19,7 @@ import logging
 import os
 from pathlib import Path
 
+from common.durable import disk_full_at, write_all
 from common.metrics import RolloutMetrics
 from services.learner.learner import Learner
 
@@ -65,10 +66,21 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def append_metrics(path: Path, line: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(line) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    """Append one line, fsynced; `common.durable.DiskFull` if there is no room, and then nothing of it stays
+    (a part of it would end the file's readable lines there, see `read_metrics`)."""
+    data = (json.dumps(line) + "\n").encode()
+    with disk_full_at(path):
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644)
+        try:
+            end = os.fstat(fd).st_size
+            try:
+                write_all(fd, data)
+                os.fsync(fd)
+            except BaseException:
+                os.ftruncate(fd, end)
+                raise
+        finally:
+            os.close(fd)
 
 
 def format_summary(lines: list[dict]) -> str:

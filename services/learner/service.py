@@ -40,6 +40,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -57,6 +58,7 @@ from common.codec import (
     encode_weights,
     summarize_segment,
 )
+from common.durable import DiskFull
 from common.metrics import RolloutMetrics
 from common.segment import Segment
 from common.settings import CONFIG_NAME, dump
@@ -221,7 +223,7 @@ class LearnerService:
             self.lags = []
             reports = self.phase(iteration, "drive", iteration, self.s.minutes_per_iteration, self.s.collect)
             line = self._line(iteration, reports, frames, segments, time.perf_counter() - start)
-            append_metrics(self.metrics_path, line)
+            self.until_room("the metrics line", append_metrics, self.metrics_path, line)
             self._publish_iteration(line)
             lines.append(line)
             log.info("iteration %d: %.1f m without intervention (%d actors)", iteration, line["distance_without_intervention"], line["actors"])
@@ -239,7 +241,7 @@ class LearnerService:
             version = self.learner.version
             reports, self.reports = self.reports, []
             line = self._line(len(lines), reports, frames, segments, time.perf_counter() - start, version=version)
-            append_metrics(self.metrics_path, line)
+            self.until_room("the metrics line", append_metrics, self.metrics_path, line)
             self._publish_iteration(line)
             lines.append(line)
             start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
@@ -281,8 +283,12 @@ class LearnerService:
         log.info("training %d steps on %d frames for version %d", steps, store_frames(self.learner), self.learner.version + 1)
         self.learner.train(steps, between_steps=lambda: self.pump())
         self.learner.publish()
-        self.learner.save(self.run_dir / "checkpoints")
+        self.until_room(f"the checkpoint of version {self.learner.version}", self.learner.save, self.run_dir / "checkpoints")
         self.publish_weights()
+
+    def until_room(self, what: str, write: Callable[..., object], *args) -> None:
+        """`until_room` with this service's wait, answering the bus while it waits."""
+        until_room(what, write, *args, wait_s=self.settings.disk_full_wait_s, pump=lambda: self.pump(timeout=0.05))
 
     def close(self) -> None:
         self.ingest.close()
@@ -335,6 +341,25 @@ class LearnerService:
             **{f"lag/{k}": v for k, v in _lag_stats(self.lags).items()},
         }
         put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
+
+
+def until_room(what: str, write: Callable[..., object], *args, wait_s: float, pump: Callable[[], None]) -> None:
+    """Run `write(*args)`; while it finds the disk full, say so once and pause, calling `pump` meanwhile, before each new try."""
+    said = False
+    while True:
+        try:
+            write(*args)
+        except DiskFull as e:
+            if not said:
+                log.error("%s: the run pauses until there is room (%s is tried again every %.0f s; actors keep their segments)", e, what, wait_s)
+                said = True
+            pause = time.monotonic() + wait_s
+            while time.monotonic() < pause:
+                pump()
+            continue
+        if said:
+            log.info("there is room again: %s is written; the run goes on", what)
+        return
 
 
 def _answer_latest(queryable, data: bytes | None) -> None:

@@ -100,12 +100,16 @@ class LearnerSettings:
     """fp32, or bf16 (autocast; weights stay float32); auto: bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs)."""
     prefetch: int = 2
     """Batches prepared ahead in a background thread while one trains (0: none, draw in the training loop)."""
+    checkpoints_kept: int = 3
+    """Checkpoints kept in <run>/checkpoints, the newest (each holds the model and Adam's moments: ~20 MB for the small encoder)."""
     model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout"))
     """The network; its shape follows the policy, the backend's commands and the world's frames."""
 
     def __post_init__(self):
-        if self.batch_size < 1 or self.threads < 1:
-            raise ValueError(f"batch_size and threads must be at least 1, got {self.batch_size} and {self.threads}")
+        if self.batch_size < 1 or self.threads < 1 or self.checkpoints_kept < 1:
+            raise ValueError(
+                f"batch_size, threads and checkpoints_kept must be at least 1, got {self.batch_size}, {self.threads} and {self.checkpoints_kept}"
+            )
         if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch) < 0:
             raise ValueError("bc_steps, steps_per_iteration (train steps), augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
@@ -225,14 +229,16 @@ class LearnerServiceSettings:
     """Drop an actor from a phase when it has not reported this long after the phase began, s."""
     publish_every: int = 200
     """async: gradient steps between published versions."""
+    disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))
+    """While the disk is full the run pauses: a checkpoint or metrics line is tried again this often, s (ingest answers "disk full" meanwhile)."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the learner joins the bus."""
 
     def __post_init__(self):
         if self.experiment.run is not None:
             keys.validate_name(self.experiment.run, "run")  # the bus's key space lfi/<run>
-        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0:
-            raise ValueError("min_actors must be >= 0, publish_every >= 1 and phase_timeout_s positive")
+        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or not self.disk_full_wait_s > 0:
+            raise ValueError("min_actors must be >= 0, publish_every >= 1, and phase_timeout_s and disk_full_wait_s positive")
 
     def rebase(self, base: LearnerServiceSettings | None = None) -> LearnerServiceSettings:
         """The defaults for the experiment's backend (its overseer profile, as `ExperimentSettings.rebase`)."""

@@ -7,6 +7,7 @@ import torch
 from common.models import ModelSettings
 from common.policy_kind import PolicyKind
 from factories import learner_segment, parameters
+from services.learner.checkpoints import CheckpointError
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner, LearnerSettings
 
@@ -113,3 +114,17 @@ def test_live_subgoal_distance_compares_the_prediction_of_k_steps_ago_with_the_g
     d.reset()
     d.observe(g_hats[0], goals[0])
     assert d.latest is None
+
+
+def test_resuming_from_a_dangling_latest_is_an_error_not_a_fresh_start(tmp_path):
+    a, store_a = make(tmp_path, "branched", "a")
+    for _ in range(2):
+        a.publish()
+        a.save(tmp_path / "ckpt")
+    store_a.close()
+    (tmp_path / "ckpt" / "learner-v1.pt").unlink()
+    b, store_b = make(tmp_path, "branched", "b")
+    with pytest.raises(CheckpointError, match="points to learner-v1.pt, which does not exist"):
+        b.restore(tmp_path / "ckpt")
+    assert b.version == -1 and b.gradient_steps == 0  # nothing half-restored
+    store_b.close()
