@@ -6,7 +6,9 @@ A service builds the keys it publishes or declares on with the functions below
 helpers (``all_actor_states(run)``). Run names, roles and ids become single key
 chunks, so every function checks them with `validate_name` and raises `KeyNameError`
 for a name that would change the key's shape (a ``/``), widen a subscription (``*``,
-``$``), open a selector (``?``, ``#``) or not survive a log line (whitespace)::
+``$``), open a selector (``?``, ``#``), not survive a log line (whitespace) or, as a
+folder, leave its parent (``.``, ``..``); every command that takes a run or sweep name
+checks it with this same function, in its settings or on its argument::
 
     session.put(keys.actor_state(run, actor_id), encode_state(...))
     sub = session.declare_subscriber(keys.all_actor_states(run), FifoChannel(256))
@@ -33,9 +35,14 @@ class KeyNameError(ValueError):
 
 
 def validate_name(s: str, what: str = "name") -> str:
-    """Return ``s`` if it is a safe key chunk: 1..128 characters, none of ``/ * $ ? #``, whitespace or control characters, not starting with ``@``."""
+    """Return ``s`` if it is a safe key chunk: 1..128 characters, none of ``/ * $ ? #``, whitespace or control characters, not starting with ``@``.
+
+    Nor ``.`` or ``..``: names are folders too (``runs/<run>``, a spool's ``<actor>``),
+    and those two would name the folder above, or the one holding every run."""
     if type(s) is not str:
         raise KeyNameError(f"{what}: expected a string, got {type(s).__name__}")
+    if s in (".", ".."):
+        raise KeyNameError(f"{what} {s!r} is not a name: as a folder it is {'this one' if s == '.' else 'the one above'}")
     if not _NAME_RE.fullmatch(s):
         raise KeyNameError(f"{what} {s[:40]!r} is not 1..{MAX_NAME_CHARS} characters without / * $ ? # @-prefix, spaces or control characters")
     return s

@@ -13,7 +13,7 @@ from services.lab.bench import bench_command
 from services.lab.cli import experiment_command, rollout_command
 from services.lab.sweep_cli import report_command, sweep_command
 from services.lab.up import UpSettings, up_command
-from services.learner.cli import export_command, learner_command
+from services.learner.cli import dataset_app, export_command, learner_command
 from services.monitor.cli import monitor_command
 from services.overseer.cli import overseer_command
 from services.router import router_command
@@ -36,6 +36,7 @@ app.command("monitor")(monitor_command)
 app.command("bench")(bench_command)
 app.command("up")(settings_command(UpSettings)(up_command))
 app.command("export")(export_command)
+app.add_typer(dataset_app, name="dataset")
 
 
 def _print_version(value: bool) -> None:

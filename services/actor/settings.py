@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from common import keys
 from common.bus import BusSettings
 from common.collection import NoiseSettings
 from common.model_settings import Encoder
@@ -50,6 +51,10 @@ class ActorServiceSettings:
     bus: BusSettings = field(default_factory=BusSettings)
     """How this actor joins the bus."""
 
+    def __post_init__(self):
+        keys.validate_name(self.run, "run")  # a key chunk and the folder <runs-dir>/<run>
+        keys.validate_name(self.actor_id, "actor id")  # and the folder of its spool
+
 
 @dataclass
 class EstopSettings:
@@ -61,3 +66,6 @@ class EstopSettings:
     """Why: it goes to the actor's log."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the stop reaches the bus."""
+
+    def __post_init__(self):
+        keys.validate_name(self.run, "run")

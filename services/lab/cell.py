@@ -22,7 +22,7 @@ def run_cell(cell_dir: Path) -> int:
     cell = json.loads((cell_dir / CELL_FILE).read_text())
     settings = experiment_settings([tuple(a) for a in cell["assignments"]])
     sweep_dir = cell_dir.resolve().parent
-    settings = dataclasses.replace(settings, run=f"{sweep_dir.name}/{cell_dir.name}", runs_dir=str(sweep_dir.parent))
+    settings = dataclasses.replace(settings, run=cell_dir.name, runs_dir=str(sweep_dir))
     settings = dataclasses.replace(settings, learner=dataclasses.replace(settings.learner, threads=int(cell["threads"])))
     setup_logging("experiment", cell["name"])
     run_experiment(settings, resume=True)

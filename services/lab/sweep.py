@@ -30,7 +30,9 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
+from common import keys
 from common.settings import SettingsError, to_tree
 from services.lab.experiment import check_simulated
 from services.lab.names import SEED, experiment_settings, key, label, setting_at
@@ -146,7 +148,8 @@ def shard(cells: Sequence[Cell], index: int, count: int) -> list[Cell]:
 
 def cell_settings(sweep: str, runs_dir: str, cell: Cell, threads: int) -> ExperimentSettings:
     s = experiment_settings(cell.assignments)
-    s = dataclasses.replace(s, run=f"{sweep}/{cell.name}", runs_dir=runs_dir)
+    # The cell is a run of its own in the sweep's folder: <runs-dir>/<sweep>/<cell>.
+    s = dataclasses.replace(s, run=cell.name, runs_dir=str(Path(runs_dir) / keys.validate_name(sweep, "sweep")))
     return dataclasses.replace(s, learner=dataclasses.replace(s.learner, threads=threads))
 
 

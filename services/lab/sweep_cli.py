@@ -26,6 +26,7 @@ def sweep_command(
     list_cells: Annotated[bool, typer.Option("--list", help="Print this shard's cells and their state, run nothing.")] = False,
 ):
     """Run one experiment per cell of a grid of settings; run it again to skip finished cells and resume an interrupted one."""
+    from common import keys
     from common.logs import setup_logging
     from common.process import stop_on_signals
     from common.settings import SettingsError
@@ -34,11 +35,12 @@ def sweep_command(
 
     setup_logging("sweep", name)
     try:
+        keys.validate_name(name, "sweep")  # the folder <runs-dir>/<sweep>
         index, count = parse_shard(shard)
         cells = grid_cells(parse_axes(grid or []), [parse_assignment(spec) for spec in fixed or []])
         mine = take_shard(cells, index, count)
         per_cell = default_threads(jobs, threads)
-    except SettingsError as e:
+    except (SettingsError, keys.KeyNameError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
     if list_cells:
@@ -79,12 +81,13 @@ def report_command(
     """Tables (markdown, CSV) and PNG figures of a sweep: mean and 95 % Student-t interval over seeds per iteration."""
     from pathlib import Path
 
+    from common import keys
     from services.lab.report import Measure, build_report, load_sweep, write_report
 
     sweep_dir = Path(runs_dir) / sweep
     try:
-        cells = load_sweep(sweep_dir)
-    except FileNotFoundError as e:
+        cells = load_sweep(Path(runs_dir) / keys.validate_name(sweep, "sweep"))
+    except (FileNotFoundError, keys.KeyNameError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
     report = build_report(cells, Measure(metric.value), sweep)

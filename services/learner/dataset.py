@@ -81,8 +81,10 @@ class SegmentStore:
     check`), beside a learner that may still be appending: no lock, nothing truncated
     or written, damage is reported rather than refused, and a record that does not
     decode is skipped like a damaged one instead of failing the open. Either way
-    `problems` holds one line per damaged, torn or skipped stretch of the log, `damage`
-    the damaged acknowledged stretches and `index_problems` what is wrong with the index.
+    `problems` holds one line per damaged, torn or skipped stretch of the log, in the
+    log's order; apart, `damage` holds the damaged acknowledged stretches, `torn_tail`,
+    `undecodable` and `accepted_earlier` the other lines, and `index_problems` what is
+    wrong with the index.
     """
 
     def __init__(self, path: str | os.PathLike, read_only: bool = False, accept_loss: bool = False):
@@ -93,6 +95,9 @@ class SegmentStore:
         self.problems: list[str] = []  # one line per stretch of the log with no usable segment
         self.damage: list[Damage] = []
         self.index_problems: list[str] = []
+        self.undecodable: list[str] = []  # read-only: records that pass their checksum and do not decode
+        self.torn_tail: str | None = None
+        self.accepted_earlier: list[str] = []  # losses accepted before whose bytes are gone (the log cut short)
         self._found_at: list[tuple[int, str]] = []  # (offset, line) of each problem, for `problems` in the log's order
         self._fd: int | None = None
         self._index_fd: int | None = None
@@ -300,7 +305,8 @@ class SegmentStore:
             why = f"record at offset {pos} passes its checksum but does not decode ({e})"
             if not self.read_only:
                 raise DatasetError(f"{self.log_path}: {why}; was it written by an incompatible version?") from e
-            self._problem(pos, f"{why}: skipped {HEADER.size + len(payload)} bytes")
+            self.undecodable.append(f"{why}: skipped {HEADER.size + len(payload)} bytes")
+            self._problem(pos, self.undecodable[-1])
             return None
         if seg.segment_id in self._segments:
             log.warning("%s: segment %r stored twice (offset %d); keeping the first", self.log_path, seg.segment_id, pos)
@@ -316,9 +322,13 @@ class SegmentStore:
             raise StoreDamaged(self._refusal(refused), refused)
         for d in found.damage:
             self._problem(d.offset, d.describe())
+        for e in found.earlier_losses:
+            self.accepted_earlier.append(f"{e.length} bytes at offset {e.offset} accepted as lost earlier (segments: {', '.join(e.text.splitlines()) or 'unknown'})")
+            self._problem(e.offset, self.accepted_earlier[-1])
         if found.torn_at is not None:
             state = "left in place" if self.read_only else "cut"
-            self._problem(found.torn_at, f"torn tail at offset {found.torn_at} ({found.torn_why}): never acknowledged, {state}")
+            self.torn_tail = f"torn tail at offset {found.torn_at} ({found.torn_why}): never acknowledged, {state}"
+            self._problem(found.torn_at, self.torn_tail)
         for line in found.index_problems:
             log.warning("%s: %s", self.index_path, line)
 

@@ -44,7 +44,7 @@ from common.models import build_model
 from common.segment import Segment
 from common.weights import to_named_tensors
 from services.learner.batches import BatchRecipe, Prefetcher, draw_batch
-from services.learner.checkpoints import LATEST, load_latest, save_checkpoint
+from services.learner.checkpoints import LATEST, CheckpointError, load_latest, save_checkpoint
 from services.learner.dataset import Sampler, SegmentStore
 from services.learner.device import (
     autocast,
@@ -192,6 +192,9 @@ class Learner:
         if state is None:
             return False
         path = Path(directory) / LATEST
+        missing = sorted(_STATE_KEYS - state.keys())
+        if missing:
+            raise CheckpointError(f"{path} is not a learner checkpoint: it lacks {', '.join(missing)}")
         if state["policy"] != self.settings.policy:
             raise ValueError(f"checkpoint {path} is of a {state['policy']} policy, not {self.settings.policy}")
         self.model.load_state_dict(state["model"])
@@ -249,6 +252,10 @@ def canonical_sampler(store: SegmentStore) -> Sampler:
     Batches then depend on which segments arrived, not on the order they arrived in,
     so a learner fed over the bus trains exactly as one fed in process."""
     return Sampler(sorted(store.segments(), key=lambda seg: (seg.actor_id, seg.episode, int(seg.steps[0]))))
+
+
+_STATE_KEYS = {"model", "optimizer", "version", "gradient_steps", "torch_rng", "augment_rng", "numpy_rng", "policy", "last_terms"}
+"""What `Learner.save` writes and `Learner.restore` needs."""
 
 
 def _bit_generator_state(rng: np.random.Generator) -> dict:

@@ -112,6 +112,8 @@ class Scan:
     """The index's valid entries."""
     index_problems: list[str] = field(default_factory=list)
     """Damage or a torn tail in the index, or entries the log contradicts: the index should be rebuilt."""
+    earlier_losses: list[Entry] = field(default_factory=list)
+    """LOST entries that match no damage found now (the log's end, cut after the loss was accepted)."""
     unindexed: list[int] = field(default_factory=list)
     """Offsets of valid log records without a STORED entry (fsynced, the index entry not yet written)."""
     has_index: bool = False
@@ -119,7 +121,8 @@ class Scan:
     @property
     def acknowledged_end(self) -> int:
         """Everything before this offset of the log was acknowledged."""
-        ends = [e.end for e in self.entries if e.kind == STORED] + [pos + HEADER.size + len(p) for pos, p in self.records]
+        # A LOST entry's stretch counts too: an accepted loss at the end is never cut as a torn tail.
+        ends = [e.end for e in self.entries] + [pos + HEADER.size + len(p) for pos, p in self.records]
         return max(ends, default=0)
 
 
@@ -176,7 +179,7 @@ def scan(log, index: bytes | None) -> Scan:
     if index is not None:
         _read_index(found, index)
     acknowledged = found.acknowledged_end
-    lost = {(e.offset, e.length, e.crc) for e in found.entries if e.kind == LOST}
+    lost = {(e.offset, e.length, e.crc): e for e in found.entries if e.kind == LOST}
     stored = [e for e in found.entries if e.kind == STORED]
     for start, end, why in bad:
         if start >= acknowledged:
@@ -193,7 +196,10 @@ def scan(log, index: bytes | None) -> Scan:
         else:
             last.why, last.ids = f"{last.why}; {missing}", [e.text for e in stored if e.end > last.offset]
     for d in found.damage:
-        d.accepted = (d.offset, d.end - d.offset, d.crc) in lost
+        accepted = lost.pop((d.offset, d.end - d.offset, d.crc), None)
+        if accepted is not None:
+            d.accepted, d.ids = True, d.ids or [i for i in accepted.text.split("\n") if i]
+    found.earlier_losses = list(lost.values())
     _match_index(found)
     return found
 

@@ -165,6 +165,8 @@ class ExperimentSettings:
     """Steering noise of the demonstrations (a config file's)."""
 
     def __post_init__(self):
+        if self.run is not None:
+            keys.validate_name(self.run, "run")  # the folder <runs-dir>/<run>; on the bus, the key space lfi/<run>
         if self.iterations < 1:
             raise ValueError(f"iterations must be at least 1, got {self.iterations}")
         for name in ("minutes_per_iteration", "bc_minutes"):
@@ -257,3 +259,11 @@ def resolves(settings: ExperimentSettings | LearnerServiceSettings, _chosen: fro
     resolved = settings.resolved()
     learner = resolved.learner if isinstance(resolved, ExperimentSettings) else resolved.experiment.learner
     check_available(learner.device, learner.precision)
+
+
+@dataclass
+class DatasetCheckSettings:
+    """Where `lfi dataset check` and `lfi dataset repair` find a run's store."""
+
+    runs_dir: str = "runs"
+    """Where runs are written: the store is <runs-dir>/<run>/dataset, its checkpoints <runs-dir>/<run>/checkpoints."""

@@ -70,6 +70,9 @@ class OverseerServiceSettings:
     bus: BusSettings = field(default_factory=BusSettings)
     """How this overseer joins the bus."""
 
+    def __post_init__(self):
+        keys.validate_name(self.run, "run")
+
     def rebase(self) -> OverseerServiceSettings:
         """The defaults for this profile: its simulated overseer."""
         return OverseerServiceSettings(profile=self.profile, simulated=overseer_profile(self.profile))

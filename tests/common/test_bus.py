@@ -62,7 +62,7 @@ def test_wildcards_match_their_family_and_nothing_else():
     assert not metrics.intersects(keys.actor_state("r1", "car-0"))
 
 
-@pytest.mark.parametrize("name", ["", "a/b", "a*", "**", "$x", "a?b", "a#b", "a b", "tab\t", "nl\n", "@verbatim", "x" * 129, 7, None])
+@pytest.mark.parametrize("name", ["", ".", "..", "a/b", "a*", "**", "$x", "a?b", "a#b", "a b", "tab\t", "nl\n", "@verbatim", "x" * 129, 7, None])
 def test_unsafe_names_are_refused(name):
     with pytest.raises(keys.KeyNameError):
         keys.validate_name(name)
@@ -72,7 +72,7 @@ def test_unsafe_names_are_refused(name):
         keys.learner_ingest(name)
 
 
-@pytest.mark.parametrize("name", ["car-0", "x" * 128, "racetrack-lbb_s0.2024-01-01T12:00", "e@mail", "über"])
+@pytest.mark.parametrize("name", ["car-0", "x" * 128, "racetrack-lbb_s0.2024-01-01T12:00", "e@mail", "über", "...", ".hidden", "a..b"])
 def test_safe_names_are_kept(name):
     assert keys.validate_name(name) == name
     zenoh.KeyExpr(keys.actor_state(name, name))  # Zenoh agrees the key is canonical

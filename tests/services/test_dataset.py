@@ -183,7 +183,7 @@ def test_an_accepted_loss_is_recorded_reported_and_only_that_damage_is_accepted(
     assert [d.ids for d in refused.value.damage] == [[segs[3].segment_id]]
 
 
-def test_a_log_cut_short_after_the_acknowledgement_is_refused(tmp_path):
+def test_a_log_cut_short_after_the_acknowledgement_is_refused(tmp_path, caplog):
     segs = fill(tmp_path, 4)
     log_path = tmp_path / LOG_NAME
     offsets = record_offsets(log_path)
@@ -191,6 +191,24 @@ def test_a_log_cut_short_after_the_acknowledgement_is_refused(tmp_path):
     with pytest.raises(StoreDamaged, match="the log ends at") as refused:
         SegmentStore(tmp_path)
     assert refused.value.damage[0].ids == [segs[2].segment_id, segs[3].segment_id]
+    SegmentStore(tmp_path, accept_loss=True).close()
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs[:2]] and log_path.stat().st_size == offsets[2] + HEADER.size + 3  # left in place
+        assert store.problems == [f"damaged record at offset {offsets[2]} (length {len(encode_segment(segs[2]))} runs past the end of the file): 19 bytes, acknowledged segments {segs[2].segment_id!r}, {segs[3].segment_id!r} accepted as lost"]
+        assert store.add(segs[3])  # nothing is appended into the accepted stretch
+    assert log_path.stat().st_size == offsets[2] + HEADER.size + 3 + HEADER.size + len(encode_segment(segs[3]))
+
+
+def test_an_accepted_loss_of_the_last_record_is_not_cut_as_a_torn_tail(tmp_path):
+    segs = fill(tmp_path, 3)
+    log_path = tmp_path / LOG_NAME
+    flip(log_path, record_offsets(log_path)[2], "payload")
+    size = log_path.stat().st_size
+    SegmentStore(tmp_path, accept_loss=True).close()
+    for _ in range(2):
+        with SegmentStore(tmp_path) as store:
+            assert len(store) == 2 and log_path.stat().st_size == size
+            assert store.damage[0].accepted and store.damage[0].ids == [segs[2].segment_id]
 
 
 def test_a_store_from_before_the_index_opens_and_gets_one(tmp_path, caplog):
