@@ -2,7 +2,7 @@ import os
 
 # highway-env renders frames through pygame; "dummy" would make them all zeros.
 os.environ.pop("SDL_VIDEODRIVER", None)
-import pytest  # noqa: E402
+import pytest
 
 
 @pytest.fixture
@@ -19,4 +19,3 @@ def small_disk(tmp_path):
         yield mount
     finally:
         subprocess.run(["umount", "-l", str(mount)], check=False)
-

@@ -323,7 +323,9 @@ class SegmentStore:
         for d in found.damage:
             self._problem(d.offset, d.describe())
         for e in found.earlier_losses:
-            self.accepted_earlier.append(f"{e.length} bytes at offset {e.offset} accepted as lost earlier (segments: {', '.join(e.text.splitlines()) or 'unknown'})")
+            self.accepted_earlier.append(
+                f"{e.length} bytes at offset {e.offset} accepted as lost earlier (segments: {', '.join(e.text.splitlines()) or 'unknown'})"
+            )
             self._problem(e.offset, self.accepted_earlier[-1])
         if found.torn_at is not None:
             state = "left in place" if self.read_only else "cut"

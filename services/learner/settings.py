@@ -107,9 +107,7 @@ class LearnerSettings:
 
     def __post_init__(self):
         if self.batch_size < 1 or self.threads < 1 or self.checkpoints_kept < 1:
-            raise ValueError(
-                f"batch_size, threads and checkpoints_kept must be at least 1, got {self.batch_size}, {self.threads} and {self.checkpoints_kept}"
-            )
+            raise ValueError(f"batch_size, threads and checkpoints_kept must be at least 1, got {self.batch_size}, {self.threads} and {self.checkpoints_kept}")
         if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch) < 0:
             raise ValueError("bc_steps, steps_per_iteration (train steps), augment_pad and prefetch cannot be negative")
         if not self.lr > 0:

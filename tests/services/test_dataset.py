@@ -194,7 +194,9 @@ def test_a_log_cut_short_after_the_acknowledgement_is_refused(tmp_path, caplog):
     SegmentStore(tmp_path, accept_loss=True).close()
     with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
         assert store.ids() == [s.segment_id for s in segs[:2]] and log_path.stat().st_size == offsets[2] + HEADER.size + 3  # left in place
-        assert store.problems == [f"damaged record at offset {offsets[2]} (length {len(encode_segment(segs[2]))} runs past the end of the file): 19 bytes, acknowledged segments {segs[2].segment_id!r}, {segs[3].segment_id!r} accepted as lost"]
+        why = f"length {len(encode_segment(segs[2]))} runs past the end of the file"
+        lost = f"acknowledged segments {segs[2].segment_id!r}, {segs[3].segment_id!r} accepted as lost"
+        assert store.problems == [f"damaged record at offset {offsets[2]} ({why}): 19 bytes, {lost}"]
         assert store.add(segs[3])  # nothing is appended into the accepted stretch
     assert log_path.stat().st_size == offsets[2] + HEADER.size + 3 + HEADER.size + len(encode_segment(segs[3]))
 
