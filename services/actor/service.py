@@ -483,10 +483,13 @@ class ActorService:
             done["verdict/rtt_p50_ms"],
             done["verdict/rtt_p99_ms"],
         )
+        said = 0.0
         while not self.shipper.wait_empty(timeout=1.0):
             if self.stop.is_set():
                 raise Stopped
-            log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+            if time.monotonic() - said >= 30.0:  # a learner whose disk is full can take long: no line per second
+                log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+                said = time.monotonic()
         values = {k: v for k, v in metrics.to_dict().items() if k != "kept"}
         report = ReportMessage(actor_id=s.actor_id, iteration=schedule.iteration, phase=schedule.phase, segments=cut, metrics=values)
         self._reports[(schedule.iteration, schedule.phase)] = report

@@ -30,8 +30,11 @@ def experiment_command(
     resume: Annotated[bool, typer.Option(help="Continue a stopped run of the same name.")] = False,
 ):
     """Run the paper's protocol in one process: BC at iteration 0, then drive under the delayed overseer, collect, retrain."""
+    from common.durable import DiskFull
     from common.logs import setup_logging
     from services.lab.experiment import run_experiment
+    from services.learner.checkpoints import CheckpointError
+    from services.learner.dataset import DatasetError
     from services.learner.run import format_summary
 
     s = settings.resolved()
@@ -39,9 +42,12 @@ def experiment_command(
     setup_logging("experiment", str(s.run), path=str(s.run_dir / "experiment.log"))
     try:
         lines = run_experiment(s, resume=resume)
-    except FileExistsError as e:
+    except (FileExistsError, DatasetError, CheckpointError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
+    except DiskFull as e:
+        typer.echo(f"error: {e}: free some space and run it again with --resume", err=True)
+        raise typer.Exit(1) from e
     typer.echo(format_summary(lines))
     typer.echo(f"results: {s.run_dir}/metrics.jsonl")
 

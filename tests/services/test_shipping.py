@@ -8,6 +8,7 @@ learner, a re-sent spool, garbage on the ingest key).
 
 import collections
 import logging
+import os
 import shutil
 import threading
 import time
@@ -431,3 +432,36 @@ def test_one_shipper_per_spool(actor_session, tmp_path):
     with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False), pytest.raises(SpoolError):
         SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False)
     SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False).close()  # released by close
+
+
+def test_the_actor_command_ends_on_its_own_full_disk_with_the_place_not_a_vehicle_error(router, small_disk, monkeypatch, capsys):
+    """The whole chain through `lfi actor`'s drive(): ship() hits ENOSPC in the spool; the message names the disk, not the vehicle."""
+    import errno
+
+    import typer
+
+    from common.bus import BusSettings
+    from services.actor import cli, service
+    from services.actor.settings import ActorServiceSettings
+
+    spool = small_disk / "spool" / "car-0"
+
+    class FullDiskActor:  # stands in for the service: ship() inside the drive raises what the spool gives
+        def __init__(self, session, settings):
+            self.shipper = SegmentShipper(session, settings.run, spool, start=False)
+
+        def run(self, stop):
+            try:
+                fill_disk(small_disk, leave=0)
+                self.shipper.ship(big_segment(0))
+            finally:
+                self.shipper.close()
+
+    monkeypatch.setattr(service, "ActorService", FullDiskActor)
+    settings = ActorServiceSettings(run=RUN, bus=BusSettings(connect=[router.endpoint]))
+    with pytest.raises(typer.Exit) as ended:
+        cli.drive(settings)  # sets up the actor's logging: to stderr
+    assert ended.value.exit_code == 1
+    errors = [line for line in capsys.readouterr().err.splitlines() if " ERROR " in line]
+    assert len(errors) == 1 and f"lfi.actor: disk full at {spool} ({os.strerror(errno.ENOSPC)}): the actor stops" in errors[0]
+    assert "cannot drive" not in errors[0]
