@@ -57,6 +57,8 @@ def check_run(run_dir: Path) -> CheckReport:
             report.lost += [] if d.accepted else d.ids
         report.damage += [f"{store.log_path}: {line}" for line in store.undecodable]
         report.notes += [f"{store.log_path}: {line}" for line in store.accepted_earlier + ([store.torn_tail] if store.torn_tail else [])]
+        if store.index_torn:
+            report.notes.append(f"{store.index_path}: {store.index_torn} (the learner cuts it at its next start)")
         for line in store.index_problems:
             report.damage.append(f"{store.index_path}: {line} (the learner rebuilds the index from the log at its next start)")
     checkpoints = run_dir / "checkpoints"

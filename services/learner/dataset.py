@@ -83,8 +83,8 @@ class SegmentStore:
     decode is skipped like a damaged one instead of failing the open. Either way
     `problems` holds one line per damaged, torn or skipped stretch of the log, in the
     log's order; apart, `damage` holds the damaged acknowledged stretches, `torn_tail`,
-    `undecodable` and `accepted_earlier` the other lines, and `index_problems` what is
-    wrong with the index.
+    `undecodable` and `accepted_earlier` the other lines, `index_problems` what is
+    wrong with the index and `index_torn` a torn last entry.
     """
 
     def __init__(self, path: str | os.PathLike, read_only: bool = False, accept_loss: bool = False):
@@ -97,6 +97,7 @@ class SegmentStore:
         self.index_problems: list[str] = []
         self.undecodable: list[str] = []  # read-only: records that pass their checksum and do not decode
         self.torn_tail: str | None = None
+        self.index_torn: str | None = None  # an entry a crash (or a write going on now) cut short
         self.accepted_earlier: list[str] = []  # losses accepted before whose bytes are gone (the log cut short)
         self._found_at: list[tuple[int, str]] = []  # (offset, line) of each problem, for `problems` in the log's order
         self._fd: int | None = None
@@ -260,10 +261,12 @@ class SegmentStore:
         """Scan the log and the index into memory; return the offset where the next record goes."""
         fd = self._fd
         assert fd is not None, "__init__ opens the log before it loads it"
-        size = os.fstat(fd).st_size
+        # The index first: a learner appending meanwhile writes a record before its entry,
+        # so every entry read here has its record inside the size read after it.
         index = self._read_index()
-        if size == 0:
-            found = Scan(has_index=index is not None)
+        size = os.fstat(fd).st_size
+        if size == 0:  # mmap refuses an empty file; an index with entries then says what went missing
+            found = scan(b"", index)
         else:
             with mmap.mmap(fd, size, access=mmap.ACCESS_READ) as mm:
                 found = scan(mm, index)
@@ -331,7 +334,8 @@ class SegmentStore:
             state = "left in place" if self.read_only else "cut"
             self.torn_tail = f"torn tail at offset {found.torn_at} ({found.torn_why}): never acknowledged, {state}"
             self._problem(found.torn_at, self.torn_tail)
-        for line in found.index_problems:
+        self.index_torn = found.index_torn
+        for line in found.index_problems + ([found.index_torn] if found.index_torn else []):
             log.warning("%s: %s", self.index_path, line)
 
     def _refusal(self, refused: list[Damage]) -> str:
@@ -347,7 +351,7 @@ class SegmentStore:
         """Bring the index up to date with the log: rebuilt whole, or only the missing entries appended."""
         lost = [d.lost_entry() for d in found.damage if not d.accepted] if accept_loss else []
         missing = [pos for pos in found.unindexed if pos in ids]
-        if not found.has_index or found.index_problems or lost:
+        if not found.has_index or found.index_problems or found.index_torn or lost:
             kept = [e for e in found.entries if e.kind == LOST]  # a person's decisions
             entries = kept + lost + [stored_entry(pos, payload, ids[pos]) for pos, payload in found.records if pos in ids]
             write_durably(self.index_path, b"".join(e.sealed() for e in entries))

@@ -116,6 +116,8 @@ class Scan:
     """LOST entries that match no damage found now (the log's end, cut after the loss was accepted)."""
     unindexed: list[int] = field(default_factory=list)
     """Offsets of valid log records without a STORED entry (fsynced, the index entry not yet written)."""
+    index_torn: str | None = None
+    """The index's torn last entry, if any (a crash between a record and its entry, or a write going on)."""
     has_index: bool = False
 
     @property
@@ -213,7 +215,11 @@ def _read_index(found: Scan, index: bytes) -> None:
         else:
             found.entries.append(entry)
     for start, end, why in bad:
-        found.index_problems.append(f"index {'torn tail' if end == len(index) else 'damaged'} at offset {start} ({why}): {end - start} bytes")
+        line = f"index {'torn tail' if end == len(index) else 'damaged'} at offset {start} ({why}): {end - start} bytes"
+        if end == len(index):
+            found.index_torn = line  # an entry a crash cut short (its record was not acknowledged yet)
+        else:
+            found.index_problems.append(line)
 
 
 def _match_index(found: Scan) -> None:

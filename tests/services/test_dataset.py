@@ -445,3 +445,14 @@ def test_a_data_set_too_small_for_a_far_negative_says_so():
     segs = _episode([0], n=4)  # k = 3: only t = 0 is eligible, and steps 0..3 all lie within 3 of t + k = 3
     with pytest.raises(NothingToSample, match="more than 3 steps"):
         Sampler(segs).sample_subgoal(64, 3, np.random.default_rng(0))
+
+
+def test_an_emptied_log_is_refused_while_its_index_remembers_acknowledged_segments(tmp_path):
+    segs = fill(tmp_path, 3)
+    (tmp_path / LOG_NAME).write_bytes(b"")
+    with pytest.raises(StoreDamaged, match="the log ends at 0") as refused:
+        SegmentStore(tmp_path)
+    assert refused.value.damage[0].ids == [s.segment_id for s in segs]
+    (tmp_path / LOG_NAME).unlink()  # gone altogether: the same
+    with pytest.raises(StoreDamaged, match="the log ends at 0"):
+        SegmentStore(tmp_path)

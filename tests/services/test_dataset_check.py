@@ -92,3 +92,27 @@ def test_no_store_and_bad_names_are_errors(tmp_path):
     for name in ("..", ".", "a/b", ""):
         result = check(tmp_path, name)
         assert result.exit_code == 2 and "error: run" in result.output, (name, result.output)
+
+
+def test_checking_beside_a_learner_that_is_appending_finds_no_damage(tmp_path):
+    import threading
+
+    from services.learner.check import check_run
+
+    run = make_run(tmp_path, n=2)
+    done = threading.Event()
+
+    def learner():
+        with SegmentStore(run / "dataset") as store:
+            for i in range(2, 80):
+                store.add(make_segment(i))
+        done.set()
+
+    writer = threading.Thread(target=learner)
+    writer.start()
+    reports = []
+    while not done.is_set():
+        reports.append(check_run(run))
+    writer.join()
+    assert len(reports) >= 3 and [r.damage for r in reports] == [[]] * len(reports)
+    assert check_run(run).segments == 80
