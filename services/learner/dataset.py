@@ -339,12 +339,14 @@ class SegmentStore:
             log.warning("%s: %s", self.index_path, line)
 
     def _refusal(self, refused: list[Damage]) -> str:
-        run = self.path.parent.name if self.path.name == "dataset" else str(self.path)
-        lines = "; ".join(d.describe() for d in refused)
+        """The error: what is damaged, and the commands that show it and accept the loss (for runs/<run>/dataset)."""
+        run, runs_dir = self.path.parent.name, self.path.parent.parent
+        args = "RUN" if self.path.name != "dataset" else run + ("" if runs_dir == Path("runs") else f" --runs-dir {runs_dir}")
+        where = f": `lfi dataset check {args}` lists it, `lfi dataset repair {args}` accepts the loss"
+        stretches = f"{len(refused)} damaged stretch{'es' if len(refused) > 1 else ''}"
         return (
-            f"{self.log_path}: {len(refused)} stretch(es) of acknowledged segments are damaged: {lines}. The learner does not "
-            f"start on a data set that lost acknowledged segments: `lfi dataset check {run}` lists the damage, "
-            f"`lfi dataset repair {run}` records it as lost (the bytes stay in place) so that the learner can start without them"
+            f"{self.log_path}: {stretches} of acknowledged segments: {'; '.join(d.describe() for d in refused)}. The learner does not start "
+            f"on a data set that lost acknowledged segments until a person has accepted the loss (the bytes stay in place){where}"
         )
 
     def _write_index(self, found: Scan, ids: dict[int, str], accept_loss: bool) -> None:

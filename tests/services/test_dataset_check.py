@@ -1,11 +1,12 @@
 """`lfi dataset check RUN` names what is damaged in a run's store and fails on it; `lfi dataset repair RUN` accepts a loss."""
 
+import pytest
 import torch
 
 from cli_helpers import invoke
 from factories import make_segment, record_offsets
 from services.learner.checkpoints import save_checkpoint
-from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
+from services.learner.dataset import HEADER, LOG_NAME, SegmentStore, StoreDamaged
 from services.learner.records import INDEX_NAME
 
 
@@ -67,6 +68,8 @@ def test_repair_accepts_the_loss_and_the_check_passes_after(tmp_path):
     log = run / "dataset" / LOG_NAME
     flip(log, record_offsets(log)[3] + HEADER.size + 50)
     assert check(tmp_path).exit_code == 1
+    with pytest.raises(StoreDamaged, match=f"`lfi dataset repair r1 --runs-dir {tmp_path}` accepts the loss"):
+        SegmentStore(run / "dataset")  # the learner's refusal says what to run
     repaired = invoke(["dataset", "repair", "r1", "--runs-dir", str(tmp_path)])
     assert repaired.exit_code == 0, repaired.output
     assert f"acknowledged segment '{make_segment(3).segment_id}' lost" in repaired.output and "1 damaged stretches recorded as lost" in repaired.output
