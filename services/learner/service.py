@@ -58,7 +58,7 @@ from common.codec import (
     encode_weights,
     summarize_segment,
 )
-from common.durable import DiskFull
+from common.durable import DiskFull, disk_full_at
 from common.metrics import RolloutMetrics
 from common.segment import Segment
 from common.settings import CONFIG_NAME, dump
@@ -88,7 +88,8 @@ class LearnerService:
         if metrics_path.exists() and not resume:
             raise FileExistsError(f"{self.run_dir} already holds a run; resume it or choose another run name")
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        dump(self.settings, self.run_dir / CONFIG_NAME)
+        with disk_full_at(self.run_dir / CONFIG_NAME):
+            dump(self.settings, self.run_dir / CONFIG_NAME)
         self.metrics_path = metrics_path
         self.store = SegmentStore(self.run_dir / "dataset")
         self.learner = Learner(self.s.learner, self.store)
