@@ -105,6 +105,8 @@ class LearnerSettings:
     """fp32, or bf16 (autocast; weights stay float32); auto: bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs)."""
     prefetch: int = 2
     """Batches prepared ahead in a background thread while one trains (0: none, draw in the training loop)."""
+    checkpoints_kept: int = 3
+    """Checkpoints kept in <run>/checkpoints, the newest (each holds the model and Adam's moments: ~20 MB for the small encoder)."""
     model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout"))
     """The network; its shape follows the policy, the backend's commands and the world's frames."""
 
@@ -113,8 +115,8 @@ class LearnerSettings:
         return max(self.steps_per_iteration, math.ceil(self.train_epochs * labelled_frames / self.batch_size))
 
     def __post_init__(self):
-        if self.batch_size < 1 or self.threads < 1:
-            raise ValueError(f"batch_size and threads must be at least 1, got {self.batch_size} and {self.threads}")
+        if self.batch_size < 1 or self.threads < 1 or self.checkpoints_kept < 1:
+            raise ValueError(f"batch_size, threads and checkpoints_kept must be at least 1, got {self.batch_size}, {self.threads} and {self.checkpoints_kept}")
         if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch, self.train_epochs) < 0:
             raise ValueError("bc_steps, steps_per_iteration (train steps), train_epochs, augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
@@ -170,6 +172,8 @@ class ExperimentSettings:
     """Steering noise of the demonstrations (a config file's)."""
 
     def __post_init__(self):
+        if self.run is not None:
+            keys.validate_name(self.run, "run")  # the folder <runs-dir>/<run>; on the bus, the key space lfi/<run>
         if self.iterations < 1:
             raise ValueError(f"iterations must be at least 1, got {self.iterations}")
         for name in ("minutes_per_iteration", "bc_minutes"):
@@ -234,14 +238,16 @@ class LearnerServiceSettings:
     """Drop an actor from a phase when it has not reported this long after the phase began, s."""
     publish_every: int = 200
     """async: gradient steps between published versions."""
+    disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))
+    """While the disk is full the run pauses: a checkpoint or metrics line is tried again this often, s (ingest answers "disk full" meanwhile)."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the learner joins the bus."""
 
     def __post_init__(self):
         if self.experiment.run is not None:
             keys.validate_name(self.experiment.run, "run")  # the bus's key space lfi/<run>
-        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0:
-            raise ValueError("min_actors must be >= 0, publish_every >= 1 and phase_timeout_s positive")
+        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or not self.disk_full_wait_s > 0:
+            raise ValueError("min_actors must be >= 0, publish_every >= 1, and phase_timeout_s and disk_full_wait_s positive")
 
     def rebase(self, base: LearnerServiceSettings | None = None) -> LearnerServiceSettings:
         """The defaults for the experiment's backend (its overseer profile, as `ExperimentSettings.rebase`)."""
@@ -260,3 +266,11 @@ def resolves(settings: ExperimentSettings | LearnerServiceSettings, _chosen: fro
     resolved = settings.resolved()
     learner = resolved.learner if isinstance(resolved, ExperimentSettings) else resolved.experiment.learner
     check_available(learner.device, learner.precision)
+
+
+@dataclass
+class DatasetCheckSettings:
+    """Where `lfi dataset check` and `lfi dataset repair` find a run's store."""
+
+    runs_dir: str = "runs"
+    """Where runs are written: the store is <runs-dir>/<run>/dataset, its checkpoints <runs-dir>/<run>/checkpoints."""

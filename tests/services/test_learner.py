@@ -7,6 +7,7 @@ import torch
 from common.models import ModelSettings
 from common.policy_kind import PolicyKind
 from factories import learner_segment, parameters
+from services.learner.checkpoints import CheckpointError
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner, LearnerSettings
 
@@ -123,3 +124,17 @@ def test_a_round_grows_with_the_data_only_when_epochs_are_asked_for():
     assert [grows.round_steps(n) for n in (640, 1_000, 6_400)] == [250, 313, 2_000]
     with pytest.raises(ValueError, match="train_epochs"):
         LearnerSettings(train_epochs=-1)
+
+
+def test_resuming_from_a_dangling_latest_is_an_error_not_a_fresh_start(tmp_path):
+    a, store_a = make(tmp_path, "branched", "a")
+    for _ in range(2):
+        a.publish()
+        a.save(tmp_path / "ckpt")
+    store_a.close()
+    (tmp_path / "ckpt" / "learner-v1.pt").unlink()
+    b, store_b = make(tmp_path, "branched", "b")
+    with pytest.raises(CheckpointError, match="points to learner-v1.pt, which does not exist"):
+        b.restore(tmp_path / "ckpt")
+    assert b.version == -1 and b.gradient_steps == 0  # nothing half-restored
+    store_b.close()
