@@ -47,6 +47,35 @@ def scripted_policy(name: str, seed: int = 0):
     return RandomPolicy(seed) if name == "random" else SCRIPTED[name]()
 
 
+class CleanExpert:
+    """The overseer's expert as the driver (any object whose `act(features)` gives an action):
+    it acts on the privileged features of the step it is about to drive, which whoever runs
+    the actor hands it after each step (`watching`); the first step of an episode goes
+    straight ahead. `lfi rollout --policy expert` counts the overseer's false alarms with it."""
+
+    version = 0
+
+    def __init__(self, expert):
+        self.expert = expert
+        self.features = None
+
+    def reset(self) -> None:
+        self.features = None
+
+    def act(self, _policy_input: dict) -> np.ndarray:
+        return self.expert.act(self.features) if self.features is not None else np.zeros(2, dtype=np.float32)
+
+    def watching(self, on_step=None):
+        """An actor's `on_step` that keeps the next step's features (and calls `on_step` too)."""
+
+        def hook(info: dict) -> None:
+            self.features = info["observation"].features
+            if on_step is not None:
+                on_step(info)
+
+        return hook
+
+
 class LearnedPolicy:
     """A trained network driving: weights arrive as named tensors and are swapped in whole.
 

@@ -35,6 +35,8 @@ class ScriptedDriver(enum.StrEnum):
     """Never steers or brakes."""
     random = "random"
     """Wandering steering."""
+    expert = "expert"
+    """The overseer's own expert driving cleanly: every takeover it gets is a false alarm."""
 
 
 @dataclass
@@ -53,7 +55,8 @@ class RolloutSettings:
     backtrack: BacktrackSettings = field(default_factory=BacktrackSettings, metadata=only("m", "k"))
     """M and k of the segments counted; every collection mode is counted."""
     policy: ScriptedDriver = ScriptedDriver.zero
-    """Scripted poor driver: zero (no steering, no braking) or random (wandering steering)."""
+    """Scripted driver: zero (no steering, no braking), random (wandering steering), or expert (the
+    overseer's expert driving cleanly, so its takeovers are the overseer's false alarms)."""
     minutes: float = 3.0
     """Simulated minutes to drive (per delay)."""
 
@@ -87,7 +90,8 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
     from services.actor.actor import Actor, LocalOverseerLink
     from services.actor.backends import BackendSettings, make_vehicle
     from services.actor.backtracker import Backtracker
-    from services.actor.policies import scripted_policy
+    from services.actor.policies import CleanExpert, scripted_policy
+    from services.overseer.expert import Expert
     from services.overseer.overseer import Overseer
 
     world = settings.world
@@ -102,14 +106,12 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
         return sink
 
     adders = [Backtracker(dataclasses.replace(settings.backtrack, mode=m), counter(m), "rollout") for m in MODES]
-    actor = Actor(
-        "rollout",
-        vehicle,
-        scripted_policy(settings.policy, world.seed),
-        LocalOverseerLink(Overseer(overseer_settings), "rollout"),
-        adders,
-        on_step=on_step,
-    )
+    if settings.policy == ScriptedDriver.expert:
+        policy = CleanExpert(Expert(overseer_settings.expert))
+        on_step = policy.watching(on_step)
+    else:
+        policy = scripted_policy(settings.policy, world.seed)
+    actor = Actor("rollout", vehicle, policy, LocalOverseerLink(Overseer(overseer_settings), "rollout"), adders, on_step=on_step)
     try:
         metrics = actor.run(settings.minutes * 60.0)
     finally:

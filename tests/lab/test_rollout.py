@@ -144,3 +144,12 @@ def test_a_short_sweep_drives_once_per_delay():
     rows = [json.loads(line) for line in result.stdout.splitlines()]
     assert [r["delay_s"] for r in rows] == [0.0, 1.5]
     assert all(r["sim_time"] == pytest.approx(3.0) and r["kept"]["demo"] == r["steps"] == 15 for r in rows)
+
+
+@pytest.mark.parametrize("scenario", ["racetrack", "highway"])
+def test_the_clean_expert_is_rarely_taken_over_and_never_fails(scenario):
+    # the overseer's own expert driving: a takeover is a false alarm; a scripted poor driver gets many more
+    expert, poor = run(scenario, "expert", delay=0.5, minutes=1.0), run(scenario, "random", delay=0.5, minutes=1.0)
+    assert expert.crashes + expert.departures == 0
+    assert expert.takeovers <= 4 and expert.takeover_steps < 0.15 * expert.steps
+    assert poor.takeover_steps > 3 * max(expert.takeover_steps, 1)
