@@ -4,6 +4,7 @@ markdown lines, every number a mean over seeds with its 95 % Student-t interval.
 from __future__ import annotations
 
 import math
+import statistics
 
 from services.lab.failure_context import failure_contexts
 from services.lab.report import (
@@ -32,6 +33,7 @@ def sections(report: Report, figures: list[str]) -> list[str]:
         if has_axis(report, axis):
             out += axis_table(report, axis, name, title)
     out += warning(report)
+    out += cost(report)
     out += ["## Figures", ""] + [f"![{name}]({name})" for name in figures]
     return out
 
@@ -149,3 +151,29 @@ def warning(report: Report) -> list[str]:
 
 def _f(x: float, digits: int = 1) -> str:
     return "–" if x is None or math.isnan(x) else f"{x:.{digits}f}"
+
+
+def cost(report: Report) -> list[str]:
+    """What the sweep cost on the machine that ran it: wall time, and the time and rate of training and driving."""
+    lines = [line for c in report.cells for line in c.lines]
+    train_s, drive_s = sum(line.get("train_s", 0.0) for line in lines), sum(line.get("drive_s", 0.0) for line in lines)
+    rates = [line["samples_per_s"] for line in lines if line.get("samples_per_s")]
+    first, last = sweep_span(report)
+    out = [
+        "## Cost",
+        "",
+        f"Wall time from the first cell's start to the last metrics line: {(last - first) / 60:.0f} min "
+        f"({len(report.cells)} cells; cells side by side count once). Summed over cells: training {train_s / 60:.0f} min, "
+        f"driving {drive_s / 60:.0f} min (each iteration's drive under the overseer; iteration 0's demonstrations are not in a line's timing).",
+    ]
+    if rates:
+        median, low, high = statistics.median(rates), min(rates), max(rates)
+        out.append(f"Training samples/s per round: median {median:.0f} (range {low:.0f}–{high:.0f}); torch threads per cell as in each cell.json.")
+    return out + [""]
+
+
+def sweep_span(report: Report) -> tuple[float, float]:
+    """(earliest config written, latest metrics line), as file times."""
+    starts = [(c.run_dir / "config.toml").stat().st_mtime for c in report.cells if (c.run_dir / "config.toml").exists()]
+    ends = [(c.run_dir / "metrics.jsonl").stat().st_mtime for c in report.cells]
+    return min(starts or ends), max(ends)

@@ -200,3 +200,16 @@ def test_how_a_failure_came_about_from_hand_made_steps():
     basic = {k: v for k, v in steps.items() if k not in ("danger", "lateral_offset", "corridor_lo", "corridor_hi")}
     (old,) = failure_contexts(basic)
     assert old.since_danger_s is None and math.isnan(old.corridor_margin_m) and "not recorded" in old.describe()
+
+
+def test_the_cost_section_sums_the_cells_timings(tmp_path):
+    from services.lab.report_md import cost
+
+    d = tmp_path / "timed"
+    for seed, rate in ((0, 900.0), (1, 1100.0), (2, 1300.0)):
+        lines = [dict(_line(i, 100.0), train_s=60.0, drive_s=30.0, samples_per_s=rate + i) for i in range(2)]
+        _cell(d, f"s{seed}", {"seed": str(seed)}, lines)
+    text = "\n".join(cost(build_report(load_sweep(d), sweep="timed")))
+    # 3 cells x 2 lines: 6 min of training, 3 of driving; the rates 900, 901, 1100, 1101, 1300, 1301
+    assert "training 6 min, driving 3 min" in text
+    assert "median 1100 (range 900–1301)" in text
