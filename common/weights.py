@@ -6,7 +6,8 @@ data being the tensor's little-endian raw bytes — which any codec (msgpack) ca
 carry without pickle. An actor calls ``load_named_tensors(model, payload)``: it
 checks every field of every tensor against the actor's own model first and raises
 `WeightsError` naming the offending tensor, so a bad or mismatched payload leaves
-the model that is driving untouched. `fingerprint` summarises an architecture
+the model that is driving untouched. A floating-point value is out of range when it
+is not finite or its magnitude passes `MAX_ABS_WEIGHT`. `fingerprint` summarises an architecture
 (names, dtypes, shapes) so two processes can tell cheaply whether they agree.
 """
 
@@ -32,6 +33,12 @@ _DTYPE_NAMES: dict[torch.dtype, str] = {
     torch.bool: "bool",
 }
 _PAYLOAD_KEYS = {"version", "tensors"}
+MAX_ABS_WEIGHT = 1e3
+"""The largest magnitude a weight may have. PyTorch's initial weights are at most 1 in
+magnitude (uniform within ±1/sqrt(fan-in), GroupNorm's scale 1) and trained ones here stay
+near 0.1; Adam moves a weight by about lr per step, so at the default lr (3e-4) drifting
+to 1e3 would take millions of gradient steps. A value past it is a corrupted or forged
+tensor, and multiplied through eight layers it overflows float32 into inf and NaN."""
 _TENSOR_KEYS = {"name", "dtype", "shape", "data"}
 
 
@@ -96,8 +103,12 @@ def _decode(name: str, entry: Any, expected: torch.Tensor) -> torch.Tensor:
     if len(data) != want:
         raise WeightsError(f"tensor {name!r}: {len(data)} bytes of data, shape {list(shape)} × {dtype_name} needs {want}")
     array = np.frombuffer(data, dtype=wire).astype(wire.newbyteorder("="), copy=True).reshape(shape)
-    if array.dtype.kind == "f" and not np.isfinite(array).all():
-        raise WeightsError(f"tensor {name!r}: {int((~np.isfinite(array)).sum())} non-finite values")
+    if array.dtype.kind == "f" and array.size:
+        if not np.isfinite(array).all():
+            raise WeightsError(f"tensor {name!r}: {int((~np.isfinite(array)).sum())} non-finite values")
+        largest = float(np.abs(array).max())
+        if largest > MAX_ABS_WEIGHT:
+            raise WeightsError(f"tensor {name!r}: a value of magnitude {largest:.3g}, over the {MAX_ABS_WEIGHT:g} a weight may have")
     return torch.from_numpy(array)
 
 
@@ -105,7 +116,7 @@ def load_named_tensors(model: nn.Module, payload: Any) -> int:
     """Load a `to_named_tensors` payload into ``model``; return its version.
 
     All-or-nothing: the names must be exactly the model's state-dict keys, and each
-    tensor's dtype, shape, byte length and finiteness must check out, before any
+    tensor's dtype, shape, byte length and range (finite, within `MAX_ABS_WEIGHT`) must check out, before any
     value is copied. Raises `WeightsError` otherwise, with ``model`` unchanged.
     """
     if not isinstance(payload, dict) or set(payload) != _PAYLOAD_KEYS:

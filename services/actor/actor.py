@@ -24,13 +24,16 @@ from typing import Protocol
 
 import numpy as np
 
-from common.driving import DRIVER_EXPERT, DRIVER_POLICY, Features, Verdict, validate_action
+from common.driving import DRIVER_EXPERT, DRIVER_POLICY, ActionError, Features, Verdict, validate_action
 from common.metrics import MetricsTracker, RolloutMetrics
 from services.actor.backtracker import Backtracker, Step
 from services.actor.noise import SteeringNoise
 from services.actor.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
+
+BRAKE_ACTION = np.array([0.0, 1.0], dtype=np.float32)
+"""Straight ahead, braking: what a step does when the policy's action cannot be executed."""
 
 
 class Policy(Protocol):
@@ -132,6 +135,8 @@ class Actor:
         """Real time only: with no verdict for this long the vehicle is stopped and the
         episode ends ("overseer_silent"); the next one starts once the overseer answers."""
         self.metrics = MetricsTracker()
+        self.unusable_actions = 0
+        """Steps whose policy action no vehicle may take (non-finite, out of range): braked instead."""
         self.clock: RealTimeClock | None = None
         self.last_end_reason: str | None = None
 
@@ -144,6 +149,15 @@ class Actor:
                 log.error("%s: e-stopped; no more driving until a person resets it", self.actor_id)
                 break
         return self.metrics.result()
+
+    def _policy_action(self, ob) -> np.ndarray:
+        """The policy's action for this step, or braking if it is not one a vehicle may take: a policy's fault never ends the actor."""
+        try:
+            return validate_action(self.policy.act(ob.policy_input()))
+        except ActionError as e:
+            self.unusable_actions += 1
+            log.error("%s: the policy's action cannot be executed (%s); braking this step", self.actor_id, e)
+            return BRAKE_ACTION.copy()
 
     def run_episode(self, max_seconds: float = float("inf")) -> float:
         """One episode (or its first `max_seconds`); returns the seconds driven.
@@ -164,7 +178,7 @@ class Actor:
             if self.between_steps is not None:
                 self.between_steps()
             self.overseer.send(episode, features, demonstrate=self.demonstration is not None)
-            policy_action = validate_action(self.policy.act(ob.policy_input()))
+            policy_action = self._policy_action(ob)
             if not realtime or features.step == 0:
                 verdict = self.overseer.receive(episode, features.step)
                 if realtime:

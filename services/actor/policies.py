@@ -1,14 +1,19 @@
-"""Scripted policies: deliberately poor drivers for exercising the overseer.
-
-Learned policies live in `common.models`; these need no weights. Each has the
-`Policy` shape the actor expects: a `version` (always 0) and `act(observation)`.
+"""What drives an actor's car: scripted policies (deliberately poor drivers for exercising
+the overseer; no weights, `version` always 0) and `LearnedPolicy`, the network of
+`common.models` with the weights the learner sends, which never drives on weights that
+fail: refused whole at load when they do not fit or their outputs are not finite, and
+given up, braking, the first step one produces an action no vehicle may take. Each has
+the `Policy` shape the actor expects: a `version` and `act(observation)`.
 """
 
 from __future__ import annotations
 
+import logging
 from typing import cast
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 class ZeroPolicy:
@@ -47,12 +52,27 @@ def scripted_policy(name: str, seed: int = 0):
     return RandomPolicy(seed) if name == "random" else SCRIPTED[name]()
 
 
+BRAKE = np.array([0.0, 1.0], dtype=np.float32)
+"""What a learned policy does at a step its network could not decide: straight ahead, braking."""
+
+PROBE_SPEEDS = (0.0, 15.0, 30.0)
+"""m/s: standing, and the highway's usual speeds."""
+
+
 class LearnedPolicy:
     """A trained network driving: weights arrive as named tensors and are swapped in whole.
 
     `update(payload)` validates the whole payload against the model before it touches a
-    single parameter (`common.weights.load_named_tensors`), so a bad set of weights is
-    refused and the car keeps driving with the version it had.
+    single parameter (`common.weights.load_named_tensors`), then runs the network on
+    probe inputs (black, white and noise frames, every command, a few speeds): weights
+    whose output there is not finite are refused and the model put back as it was. So a
+    bad set of weights is refused and the car keeps driving with the version it had.
+
+    If a version that passed the probe still produces an action no vehicle may take
+    (non-finite: the network overflowed on a real frame), `act` brakes for that step,
+    refuses the version (`refused_up_to`, `refusals`), puts the version before it back
+    and drives on with that. With no version left that did not fail, it brakes at every
+    step until good weights arrive.
     """
 
     def __init__(self, model_settings, payload: dict | None = None):
@@ -72,6 +92,14 @@ class LearnedPolicy:
         self.fingerprint = fingerprint(self.model)
         """The architecture's names, dtypes and shapes, hashed: weights from the bus must carry the same."""
         self.version = -1
+        self.refused_up_to = -1
+        """The newest version refused, at load or while it drove: it and every older one are never taken again."""
+        self.refusals = 0
+        """Versions refused while they drove (their action was not one a vehicle may take)."""
+        self.on_refused = None
+        """Called with the reason when a driving version is refused (`Vehicle.fault`: a real truck brakes)."""
+        self._previous: tuple[int, dict] | None = None
+        """The version before the one driving and its weights: what a refused version gives way to."""
         self.subgoals: SubgoalDistance | None = None
         """Tracks the live sub-goal distance once `track_subgoals(k)` was called (sub-goal policies)."""
         if payload is not None:
@@ -87,22 +115,89 @@ class LearnedPolicy:
         if self.subgoals is not None:
             self.subgoals.reset()
 
-    def update(self, payload: dict) -> int:
-        from common.weights import load_named_tensors
+    @property
+    def braking(self) -> bool:
+        """No version is left that did not fail: every step brakes."""
+        return self.version < 0 and self.refused_up_to >= 0
 
-        self.version = load_named_tensors(self.model, payload)
-        return self.version
+    def update(self, payload: dict) -> int:
+        """Swap in a weights payload whole and return its version.
+
+        `WeightsError`, with the model as it was, if the payload does not fit the model or
+        the network's outputs on the probe inputs are not finite."""
+        from common.weights import WeightsError, load_named_tensors
+
+        previous = (self.version, {name: t.clone() for name, t in self.model.state_dict().items()})
+        version = load_named_tensors(self.model, payload)
+        problem = probe_problem(self.model)
+        if problem is not None:
+            self.model.load_state_dict(previous[1])
+            self.refused_up_to = max(self.refused_up_to, version)
+            raise WeightsError(f"version {version}: {problem}")
+        self.version, self._previous = version, previous
+        return version
 
     def act(self, observation: dict) -> np.ndarray:
+        from common.driving import ActionError
         from common.models import SubgoalPolicy, act, act_with_goals
 
+        if self.braking:
+            return BRAKE.copy()
         frames, speed, command = observation["frames"], float(observation["speed"]), int(observation["command"])
-        if self.subgoals is None:
-            return act(self.model, frames, speed, command)
-        # track_subgoals arms the distance for a sub-goal policy only.
-        action, g_hat, g = act_with_goals(cast(SubgoalPolicy, self.model), frames, speed, command)
+        try:
+            if self.subgoals is None:
+                return act(self.model, frames, speed, command)
+            # track_subgoals arms the distance for a sub-goal policy only.
+            action, g_hat, g = act_with_goals(cast(SubgoalPolicy, self.model), frames, speed, command)
+            if not (np.isfinite(g_hat).all() and np.isfinite(g).all()):
+                raise ActionError("the sub-goal embeddings are not finite")
+        except ActionError as e:
+            self._refuse_driving(str(e))
+            return BRAKE.copy()
         self.subgoals.observe(g_hat, g)
         return action
+
+    def _refuse_driving(self, problem: str) -> None:
+        bad, previous = self.version, self._previous
+        self.refused_up_to, self.refusals, self._previous = max(self.refused_up_to, bad), self.refusals + 1, None
+        if previous is None:
+            self.version = -1  # the version before failed too: nothing left to drive with
+        else:
+            self.model.load_state_dict(previous[1])
+            self.version = previous[0]
+        if self.subgoals is not None:
+            self.subgoals.reset()
+        now = f"driving on with version {self.version}" if not self.braking else "braking at every step until good weights arrive"
+        log.error("weights version %d made the policy's action unusable (%s): braked this step, refused the version; %s", bad, problem, now)
+        if self.on_refused is not None:
+            self.on_refused(f"weights version {bad} refused while driving: {problem}")
+
+
+def probe_problem(model) -> str | None:
+    """Why ``model``'s outputs on the probe inputs are not all finite, or None if they are.
+
+    The probes: black, white and fixed-seed noise frames, at every command and at each
+    of `PROBE_SPEEDS`; one batched forward pass, a few milliseconds on a CPU."""
+    import torch
+
+    s = model.settings
+    frames = [np.zeros((s.frame_stack, s.frame_size, s.frame_size), np.uint8), np.full((s.frame_stack, s.frame_size, s.frame_size), 255, np.uint8)]
+    frames.append(np.random.default_rng(0).integers(0, 256, (s.frame_stack, s.frame_size, s.frame_size), dtype=np.uint8))
+    cases = [(f, v, c) for f in frames for v in PROBE_SPEEDS for c in range(s.n_commands)]
+    device = next(model.parameters()).device
+    x = torch.from_numpy(np.stack([f for f, _, _ in cases])).to(device)
+    speed = torch.tensor([v for _, v, _ in cases], dtype=torch.float32, device=device)
+    command = torch.tensor([c for _, _, c in cases], dtype=torch.long, device=device)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            outputs = model.forward_with_goals(x, speed, command) if hasattr(model, "forward_with_goals") else model(x, speed, command)
+    finally:
+        model.train(was_training)
+    names = ("steer", "brake logit", "sub-goal", "goal embedding")
+    bad = [name for name, out in zip(names, outputs) if not bool(torch.isfinite(out).all())]
+    return f"its {' and '.join(bad)} output is not finite on the probe inputs" if bad else None
 
 
 class SubgoalDistance:

@@ -6,10 +6,12 @@ The pure `Actor` loop drives; this module connects it to the bus:
   the verdict for that very step on ``overseer/<id>/command`` (lockstep: simulators
   only step once the overseer has spoken; with no overseer alive the car does not
   drive, and says so).
-- `WeightSubscriber` (Acme's variable client) keeps the newest weights that arrived on
-  ``learner/weights`` and asks the learner's queryable for the latest at start, so a
-  late or restarted actor drives the current policy; `update(policy)` swaps them in
-  between steps, never inside one, and refuses weights that do not fit the model.
+- `WeightSubscriber` (Acme's variable client, services/actor/weight_subscriber.py) keeps
+  the newest weights that arrived on ``learner/weights`` and asks the learner's
+  queryable for the latest at start, so a late or restarted actor drives the current
+  policy; `update(policy)` swaps them in between steps, never inside one, and refuses
+  weights not signed by the run's key (``--weights-key``), too far ahead, or that do
+  not fit the model.
 - `SegmentShipper` spools every segment to disk and delivers it to the learner until
   acknowledged; a phase's report goes out only once its segments are all acknowledged.
 - `ScheduleFollower` reads ``learner/schedule``: which phase to drive (the experts'
@@ -47,7 +49,6 @@ from common.codec import (
     decode_estop,
     decode_schedule,
     decode_verdict,
-    decode_weights,
     encode_camera,
     encode_report,
     encode_road,
@@ -57,7 +58,7 @@ from common.collection import BacktrackSettings
 from common.driving import Features, Verdict
 from common.models import ModelSettings
 from common.seeding import demonstration_seed, iteration_seed
-from common.weights import WeightsError
+from common.signing import public_key_path
 from services.actor.actor import Actor
 from services.actor.backends import backend_info, make_vehicle
 from services.actor.backtracker import Backtracker
@@ -66,6 +67,7 @@ from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.progress import PhaseProgress
 from services.actor.settings import ActorServiceSettings
 from services.actor.shipper import SegmentShipper
+from services.actor.weight_subscriber import WeightSubscriber
 
 log = logging.getLogger(__name__)
 
@@ -177,63 +179,6 @@ class BusOverseerLink:
     def silent_s(self) -> float:
         """Seconds since the last valid verdict arrived."""
         return time.monotonic() - self._heard_at
-
-    def close(self) -> None:
-        self._subscriber.undeclare()
-
-
-class WeightSubscriber:
-    """Keeps the newest weights that arrived; `update` swaps them into a policy between steps."""
-
-    def __init__(self, session: zenoh.Session, run: str, policy_kind: str):
-        self.session, self.key, self.policy_kind = session, keys.learner_weights(run), policy_kind
-        self._lock = threading.Lock()
-        self._pending: bytes | None = None
-        self.refused = 0
-        self.on_refused = None
-        """Called with the reason when weights are refused (`Vehicle.fault`: a real truck brakes)."""
-        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        with self._lock:  # only the newest matters: a ring of one
-            self._pending = sample.payload.to_bytes()
-
-    def fetch_latest(self, timeout: float = 2.0) -> bool:
-        """Ask the learner for the current weights (late joiners); True if an answer came."""
-        got = False
-        for reply in self.session.get(self.key, timeout=timeout):
-            if reply.ok is not None:
-                self._on_sample(reply.ok)
-                got = True
-        return got
-
-    def update(self, policy: LearnedPolicy) -> bool:
-        """Load the pending weights if they are newer; True if the policy changed."""
-        with self._lock:
-            data, self._pending = self._pending, None
-        if data is None:
-            return False
-        try:
-            msg = decode_weights(data)
-            if msg.policy != self.policy_kind:
-                raise WeightsError(f"weights are for a {msg.policy} policy, this actor drives {self.policy_kind}")
-            if msg.fingerprint != policy.fingerprint:
-                # Refused whole, before a tensor is looked at: the learner trains another architecture.
-                raise WeightsError(
-                    f"weights are for another architecture (fingerprint {msg.fingerprint[:12]}, this actor's model {policy.fingerprint[:12]}): "
-                    "the learner's and this actor's model settings differ"
-                )
-            if msg.version <= policy.version:
-                return False
-            policy.update(msg.payload)
-        except (CodecError, WeightsError) as e:
-            self.refused += 1
-            log.error("refused weights: %s; driving on with version %d", e, policy.version)
-            if self.on_refused is not None:
-                self.on_refused(f"weights refused: {e}")
-            return False
-        log.info("now driving version %d", policy.version)
-        return True
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -370,7 +315,8 @@ class ActorService:
         self._token = declare_alive(session, s.run, "actor", s.actor_id)
         self.stop = threading.Event()
         self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.verdict_wait_log_s, realtime=self.info.realtime)
-        self.weights = WeightSubscriber(session, s.run, s.policy)
+        key = Path(s.weights_key) if s.weights_key else public_key_path(Path(s.runs_dir) / s.run)
+        self.weights = WeightSubscriber(session, s.run, s.policy, key_path=key, max_version_jump=s.max_version_jump)
         self.schedule = ScheduleFollower(session, s.run)
         self.shipper = SegmentShipper(session, s.run, spool)
         self.policy = LearnedPolicy(self.model_settings)
@@ -442,7 +388,7 @@ class ActorService:
         vehicle = make_vehicle(s.vehicle, seed)
         vehicle.connect()
         self.vehicle = vehicle
-        self.link.on_verdict, self.weights.on_refused = vehicle.heartbeat, vehicle.fault
+        self.link.on_verdict, self.weights.on_refused, self.policy.on_refused = vehicle.heartbeat, vehicle.fault, vehicle.fault
         policy = ZeroPolicy() if demonstrating else self.policy
         self.policy.track_subgoals(schedule.k)
         self.link.extra = {}
@@ -469,7 +415,7 @@ class ActorService:
         try:
             metrics = actor.run(schedule.minutes * 60.0)
         finally:
-            self.link.on_verdict = self.weights.on_refused = None
+            self.link.on_verdict = self.weights.on_refused = self.policy.on_refused = None
             self.vehicle = None
             vehicle.disconnect()
         done = progress.finish(metrics, self.link.round_trips)
@@ -531,8 +477,8 @@ class ActorService:
         self._token.undeclare()
 
     def _between_steps(self) -> None:
-        if self.weights.update(self.policy):
-            self.link.policy_version = self.policy.version
+        self.weights.update(self.policy)
+        self.link.policy_version = self.policy.version  # also after the policy gave up a version that failed
         # The distance of the step just taken travels with the next step's state.
         subgoals = self.policy.subgoals
         self.link.extra = {} if subgoals is None or subgoals.latest is None else {"subgoal_distance": subgoals.latest}
@@ -542,6 +488,10 @@ class ActorService:
         while True:
             self._between_steps()
             if self.policy.version >= version:
+                break
+            refused = max(self.policy.refused_up_to, self.weights.unconfirmed if self.weights.unconfirmed is not None else -1)
+            if refused >= version:
+                log.warning("weights version %d was refused; driving this phase with version %d", refused, self.policy.version)
                 break
             if self.stop.wait(0.05):
                 raise Stopped

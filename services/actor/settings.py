@@ -41,6 +41,12 @@ class ActorServiceSettings:
     """Where <runs-dir>/<run>/spool/<id> (its unacknowledged segments) lives."""
     spool_dir: str | None = field(default=None, metadata=HIDDEN)
     """Where unacknowledged segments wait (default <runs-dir>/<run>/spool/<id>)."""
+    weights_key: str | None = None
+    """The learner's public key, which every weights message must be signed by (default <runs-dir>/<run>/signing/weights.pub;
+    another host's actors get a copy of that file)."""
+    max_version_jump: int = 100
+    """Refuse weights more than this many versions ahead of the ones driving until the learner's next version confirms them
+    (one version per sync iteration, or per publish-every gradient steps in async: no stream of them skips 100 between two steps)."""
     verdict_wait_log_s: float = 2.0
     """Say that the car is waiting for an overseer after this long without a verdict, s."""
     camera_every_s: float = 0.5
@@ -49,6 +55,10 @@ class ActorServiceSettings:
     """Real time: stop the vehicle when no verdict has come for this long, s."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How this actor joins the bus."""
+
+    def __post_init__(self):
+        if self.max_version_jump < 1:
+            raise ValueError(f"max_version_jump must be at least 1, got {self.max_version_jump}")
 
 
 @dataclass

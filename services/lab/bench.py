@@ -165,16 +165,16 @@ def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = Fa
 # -- 2: weight propagation -------------------------------------------------------------------
 
 
-def weight_probe(endpoint: str, run: str, versions: int) -> None:
+def weight_probe(endpoint: str, run: str, versions: int, key_path: str) -> None:
     """An actor's weight path alone: subscribe, swap in between 1 ms 'steps', print when each version landed."""
     from common.bus import ZenohOptions, open_session
     from common.models import ModelSettings
     from services.actor.policies import LearnedPolicy
-    from services.actor.service import WeightSubscriber
+    from services.actor.weight_subscriber import WeightSubscriber
 
     policy = LearnedPolicy(ModelSettings(policy=PolicyKind.subgoal))
     with open_session(ZenohOptions(connect=[endpoint], gossip=False)) as session:
-        sub = WeightSubscriber(session, run, "subgoal")
+        sub = WeightSubscriber(session, run, "subgoal", key_path=key_path)
         print("ready", flush=True)
         while policy.version < versions - 1:
             if sub.update(policy):
@@ -190,6 +190,7 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
     from common.bus import ZenohOptions, open_session, put_reliable
     from common.codec import encode_weights
     from common.models import ModelSettings, build_model
+    from common.signing import WeightsSigner, public_key_path
     from common.weights import fingerprint, to_named_tensors
     from services.router import run_router
 
@@ -200,9 +201,11 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
     ready.wait(10)
     env = dict(os.environ)
     env.pop("SDL_VIDEODRIVER", None)
+    keys_dir = tempfile.TemporaryDirectory()
+    signer, key = WeightsSigner.for_run(keys_dir.name, "wbench"), str(public_key_path(keys_dir.name))
     probes = [
         subprocess.Popen(
-            [sys.executable, "-c", f"from services.lab.bench import weight_probe; weight_probe({endpoint!r}, 'wbench', {versions})"],
+            [sys.executable, "-c", f"from services.lab.bench import weight_probe; weight_probe({endpoint!r}, 'wbench', {versions}, {key!r})"],
             stdout=subprocess.PIPE,
             text=True,
             env=env,
@@ -221,7 +224,7 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
                 with torch.no_grad():
                     for param in model.parameters():
                         param.add_(0.001)
-                data = encode_weights(to_named_tensors(model, v), "subgoal", fingerprint(model))
+                data = signer.sign(encode_weights(to_named_tensors(model, v), "subgoal", fingerprint(model)))
                 size = len(data)
                 put_at[v] = time.time()
                 put_reliable(session, keys.learner_weights("wbench"), data)
@@ -239,6 +242,7 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
         for p in probes:
             if p.poll() is None:
                 p.kill()
+        keys_dir.cleanup()
         stop.set()
         router.join(10)
 

@@ -12,10 +12,12 @@ With ``--connect ENDPOINT`` it starts only actors, joined to that router (anothe
 host's learner runs the schedule; ``--run`` names its run). Their ids are
 ``<id-prefix>-<i>`` (default prefix: this host's name), refused if already on the bus,
 and their seeds derive from the ids, so hosts neither collide nor drive the same
-worlds. Settings are `UpSettings`, each one option: the launcher's own and the
-learner's (the experiment and its schedule, services/learner/settings.py), which the
-learner is handed as ``runs/<run>/config.toml``; the overseer and the actors get the
-few they need as options, from the same values::
+worlds; they verify the learner's weights with the public key of the run
+(``--weights-key``, a copy of ``runs/<run>/signing/weights.pub`` from the learner's host).
+Settings are `UpSettings`, each one option: the launcher's own and the learner's (the
+experiment and its schedule, services/learner/settings.py), which the learner is handed
+as ``runs/<run>/config.toml``; the overseer and the actors get the few they need as
+options, from the same values::
 
     lfi up --actors 2 --scenario racetrack --iterations 2
     lfi up --connect tcp/127.0.0.1:7447 --run r1 --actors 2 --id-prefix host-b
@@ -80,6 +82,9 @@ class UpSettings:
     """Start only actors, joined to this router, e.g. tcp/HOST:7447 (another host runs the learner)."""
     id_prefix: str | None = None
     """Actor ids are <id-prefix>-<i>; default car or truck, or with --connect <this host's name>-car (truck)."""
+    weights_key: str | None = None
+    """The learner's public key the actors verify weights with (default <runs-dir>/<run>/signing/weights.pub, made here
+    for a local run; with --connect, a copy of that file from the learner's host)."""
 
     def __post_init__(self):
         if self.actors < 1:
@@ -170,6 +175,13 @@ def config_path(s: UpSettings) -> Path:
     return s.run_dir / CONFIG_NAME
 
 
+def weights_key(s: UpSettings) -> Path:
+    """The public key the actors are handed (`common.signing`): given, or the run's own."""
+    from common.signing import public_key_path
+
+    return Path(s.weights_key) if s.weights_key else public_key_path(s.run_dir)
+
+
 def plan(s: UpSettings) -> list[Planned]:
     """The services of a resolved `UpSettings`, in starting order (router first, when there is one).
 
@@ -190,6 +202,7 @@ def plan(s: UpSettings) -> list[Planned]:
         out.append(Planned(f"actor-{i}", (
             "actor", *run, "--id", ident, "--seed", str(actor_seed(s, i, ident)), "--backend", str(e.backend), *world,
             "--truck-scenario", str(e.truck_scenario), "--policy", str(e.policy), "--encoder", str(e.learner.model.encoder), "--runs-dir", e.runs_dir,
+            "--weights-key", str(weights_key(s)),
         ), ("actor", ident)))  # fmt: skip
     return out
 
@@ -272,11 +285,16 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
 
     planned = plan(s)
     if s.connect is None:
+        from common.signing import ensure_key_pair
+
         write_learner_config(s)
+        ensure_key_pair(s.run_dir)  # before any actor asks for the public key; the learner signs with it
         start(c, planned[0])
         planned = planned[1:]
     session = c.join(ZenohOptions(connect=[s.endpoint]), router=None if s.connect else "router")
     if s.connect is not None:
+        if not weights_key(s).is_file():
+            say(f"no learner public key at {weights_key(s)}: the actors refuse every weights message until it is there (copy it from the learner's host)")
         ours = {p.token for p in planned}
         taken = sorted(ident for role, ident in c.present() if (role, ident) in ours)
         if taken:

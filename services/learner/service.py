@@ -5,8 +5,9 @@ It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
 
 - ``learner/ingest`` (query): a segment; the reply is the acknowledgement, sent after
   the segment is durable (`IngestServer`); duplicates are acknowledged, stored once.
-- ``learner/weights``: every new version is put here, and a queryable returns the
-  latest (late joiners, restarted actors).
+- ``learner/weights``: every new version is put here, signed with the run's key
+  (``runs/<run>/signing/``, made on the first start and kept on ``--resume``;
+  common/signing.py), and a queryable returns the latest (late joiners, restarted actors).
 - ``learner/schedule``: what the actors drive next, put on every change and returned
   by a queryable.
 - ``learner/report`` (query): an actor's account of a phase, sent once all its
@@ -60,6 +61,7 @@ from common.codec import (
 from common.metrics import RolloutMetrics
 from common.segment import Segment
 from common.settings import CONFIG_NAME, dump
+from common.signing import WeightsSigner
 from common.weights import fingerprint
 from services.learner.dataset import SegmentStore
 from services.learner.ingest import IngestServer
@@ -88,6 +90,7 @@ class LearnerService:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         dump(self.settings, self.run_dir / CONFIG_NAME)
         self.metrics_path = metrics_path
+        self.signer = WeightsSigner.for_run(self.run_dir, self.run_name)
         self.store = SegmentStore(self.run_dir / "dataset")
         self.learner = Learner(self.s.learner, self.store)
         if resume:
@@ -169,7 +172,7 @@ class LearnerService:
 
     def publish_weights(self) -> None:
         payload = self.learner.weights()
-        self.weights_bytes = encode_weights(payload, self.s.policy, fingerprint(self.learner.model))
+        self.weights_bytes = self.signer.sign(encode_weights(payload, self.s.policy, fingerprint(self.learner.model)))
         put_reliable(self.session, self._weights_key, self.weights_bytes)
         log.info("published version %d (%.1f MB)", self.learner.version, len(self.weights_bytes) / 1e6)
 

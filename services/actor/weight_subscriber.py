@@ -1,0 +1,166 @@
+"""The actor's weight subscriber (Acme's variable client): the learner's newest signed weights, checked, swapped in between steps.
+
+`WeightSubscriber` keeps the newest payload that arrived on ``learner/weights`` (a ring
+of one: only the newest matters) and asks the learner's queryable for the latest at
+start. The actor's loop calls `update(policy)` between steps, never inside one, which
+takes the pending payload and refuses it, in this order:
+
+1. not signed by the run's key (`common.signing`): forged, unsigned, or changed by as
+   much as one bit; checked before a byte of it is decoded;
+2. not a valid weights message (`common.codec`), or one for another policy kind or
+   architecture (its fingerprint);
+3. a version more than ``max_version_jump`` ahead of the one driving, unless the
+   learner confirms it: the next version heard lies beyond the refused one and within
+   the jump of it (a learner that really is far ahead keeps counting; a stray huge
+   version, the 2⁶² that once masked every later version, is not followed by its successor);
+4. tensors that do not fit the model or are out of range, or outputs on the probe
+   inputs that are not finite (`LearnedPolicy.update`).
+
+A version no newer than the one driving, or than one refused before, is ignored
+without a word (the learner re-announces its latest). Each refusal is counted by its
+reason in `refusals`, logged (once per reason every `LOG_EVERY_S`, with the count
+since), and reported to `on_refused` (`Vehicle.fault`: a real truck brakes); the policy
+drives on with the version it had. The public key is read from ``key_path`` when the
+first weights arrive and held from then on, so an actor may start before the learner
+has made the run's key::
+
+    sub = WeightSubscriber(session, run, "subgoal", key_path=public_key_path(run_dir))
+    sub.fetch_latest()
+    while driving:
+        sub.update(policy)         # between steps
+        ...
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections import Counter
+from pathlib import Path
+
+import zenoh
+
+from common import keys
+from common.codec import CodecError, WeightsMessage, decode_weights
+from common.logs import Throttled
+from common.signing import SignatureError, SigningKeyError, WeightsVerifier
+from common.weights import WeightsError
+from services.actor.policies import LearnedPolicy
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_VERSION_JUMP = 100
+"""The default of `ActorServiceSettings.max_version_jump`, which says why."""
+LOG_EVERY_S = 10.0
+"""A refusal of the same reason is logged at most this often (a flood of forged weights is one line, with its count)."""
+
+
+class WeightSubscriber:
+    """See the module docstring."""
+
+    def __init__(
+        self, session: zenoh.Session, run: str, policy_kind: str, *, key_path: str | os.PathLike, max_version_jump: int = DEFAULT_MAX_VERSION_JUMP
+    ):
+        if max_version_jump < 1:
+            raise ValueError(f"max_version_jump must be at least 1, got {max_version_jump}")
+        self.session, self.run, self.key, self.policy_kind = session, run, keys.learner_weights(run), policy_kind
+        self.key_path, self.max_version_jump = Path(key_path), max_version_jump
+        self._verifier: WeightsVerifier | None = None
+        self._lock = threading.Lock()
+        self._pending: bytes | None = None
+        self.unconfirmed: int | None = None
+        """The version last refused as a jump, until a version is taken: what a confirming successor must lie beyond."""
+        self.refused = 0
+        """Payloads refused, whatever the reason."""
+        self.refusals: Counter[str] = Counter()
+        """Payloads refused by reason: signature, message, policy, fingerprint, jump, tensors."""
+        self._log = Throttled(log, LOG_EVERY_S)
+        self.on_refused = None
+        """Called with the reason when weights are refused (`Vehicle.fault`: a real truck brakes)."""
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._lock:  # only the newest matters: a ring of one
+            self._pending = sample.payload.to_bytes()
+
+    def fetch_latest(self, timeout: float = 2.0) -> bool:
+        """Ask the learner for the current weights (late joiners); True if a signed answer came.
+
+        Every reply is verified here, so a stranger's queryable answering junk on the
+        same key cannot displace the learner's answer."""
+        got = False
+        for reply in self.session.get(self.key, timeout=timeout):
+            if reply.ok is None:
+                continue
+            data = reply.ok.payload.to_bytes()
+            try:
+                self._verified(data)
+            except (SignatureError, SigningKeyError) as e:
+                self._refuse("signature", str(e), None)
+                continue
+            with self._lock:
+                self._pending = data
+            got = True
+        return got
+
+    def update(self, policy: LearnedPolicy) -> bool:
+        """Load the pending weights if they pass every check and are newer; True if the policy changed."""
+        with self._lock:
+            data, self._pending = self._pending, None
+        if data is None:
+            return False
+        try:
+            msg = decode_weights(self._verified(data))
+        except (SignatureError, SigningKeyError) as e:
+            return self._refuse("signature", str(e), policy)
+        except CodecError as e:
+            return self._refuse("message", str(e), policy)
+        if msg.policy != self.policy_kind:
+            return self._refuse("policy", f"weights are for a {msg.policy} policy, this actor drives {self.policy_kind}", policy)
+        if msg.fingerprint != policy.fingerprint:
+            # Refused whole, before a tensor is looked at: the learner trains another architecture.
+            why = (
+                f"weights are for another architecture (fingerprint {msg.fingerprint[:12]}, this actor's model {policy.fingerprint[:12]}): "
+                "the learner's and this actor's model settings differ"
+            )
+            return self._refuse("fingerprint", why, policy)
+        if msg.version <= max(policy.version, policy.refused_up_to) or msg.version == self.unconfirmed:
+            return False  # not newer, or the refused jump announced again (still unconfirmed)
+        if not self._jump_allowed(msg, policy):
+            why = f"version {msg.version} is more than {self.max_version_jump} ahead of version {policy.version}; taken once the next version confirms it"
+            return self._refuse("jump", why, policy)
+        try:
+            policy.update(msg.payload)
+        except WeightsError as e:
+            policy.refused_up_to = max(policy.refused_up_to, msg.version)  # never taken again: re-announced, it is ignored
+            return self._refuse("tensors", str(e), policy)
+        self.unconfirmed = None
+        log.info("now driving version %d", policy.version)
+        return True
+
+    def _verified(self, data: bytes) -> memoryview:
+        if self._verifier is None:
+            # Read once, then held: the run's key does not change while an actor drives.
+            self._verifier = WeightsVerifier.from_file(self.key_path, self.run)
+            log.info("verifying weights with the learner's public key %s", self.key_path)
+        return self._verifier.verify(data)
+
+    def _jump_allowed(self, msg: WeightsMessage, policy: LearnedPolicy) -> bool:
+        if policy.version < 0 or msg.version - policy.version <= self.max_version_jump:
+            return True  # a fresh actor takes the learner's current version, whatever its number
+        confirmed = self.unconfirmed is not None and self.unconfirmed < msg.version <= self.unconfirmed + self.max_version_jump
+        self.unconfirmed = msg.version
+        return confirmed
+
+    def _refuse(self, reason: str, why: str, policy: LearnedPolicy | None) -> bool:
+        self.refused += 1
+        self.refusals[reason] += 1
+        version = "none" if policy is None else str(policy.version)
+        self._log.log(logging.ERROR, reason, "refused weights (%s): %s; driving on with version %s", reason, why, version)
+        if self.on_refused is not None and policy is not None:
+            self.on_refused(f"weights refused: {why}")
+        return False
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
