@@ -83,9 +83,12 @@ def overseer_command(run: str, actor_id: str) -> str:
     return f"{_root(run)}/overseer/{validate_name(actor_id, 'actor id')}/command"
 
 
-def learner_ingest(run: str) -> str:
-    """``lfi/<run>/learner/ingest``: segments go here as query payloads; the reply is the ack."""
-    return f"{_root(run)}/learner/ingest"
+def learner_ingest(run: str, actor_id: str) -> str:
+    """``lfi/<run>/learner/ingest/<id>``: actor ``<id>``'s segments go here as query payloads; the reply is the ack.
+
+    The sender is in the key so that access control can bind it to the actor's
+    credentials, and the learner refuses a segment whose payload names another actor."""
+    return f"{_root(run)}/learner/ingest/{validate_name(actor_id, 'actor id')}"
 
 
 def learner_weights(run: str) -> str:
@@ -141,6 +144,11 @@ def all_overseer_commands(run: str) -> str:
     return f"{_root(run)}/overseer/*/command"
 
 
+def all_learner_ingest(run: str) -> str:
+    """``lfi/<run>/learner/ingest/*``: the learner's queryable, for every actor's segments."""
+    return f"{_root(run)}/learner/ingest/*"
+
+
 def all_alive(run: str) -> str:
     """``lfi/<run>/alive/**``."""
     return f"{_root(run)}/alive/**"
@@ -161,6 +169,14 @@ def parse_alive(run: str, key: str) -> tuple[str, str]:
     if len(parts) != 2:
         raise KeyNameError(f"{key!r} is not a liveliness key {prefix}<role>/<id>")
     return validate_name(parts[0], "role"), validate_name(parts[1], "id")
+
+
+def parse_learner_ingest(run: str, key: str) -> str:
+    """The actor id of an ``lfi/<run>/learner/ingest/<id>`` key; KeyNameError for any other key."""
+    prefix = f"{_root(run)}/learner/ingest/"
+    if not key.startswith(prefix):
+        raise KeyNameError(f"{key!r} is not an ingest key {prefix}<id>")
+    return validate_name(key[len(prefix) :], "actor id")
 
 
 def parse_actor_state(run: str, key: str) -> str:

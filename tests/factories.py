@@ -11,8 +11,8 @@ from services.learner.dataset import HEADER, LOG_NAME
 STACK, H, W = 3, 6, 5
 
 
-def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, int] = (H, W)) -> Segment:
-    """Segment i of actor "car-<i % 3>"; frames random, so any frame mix-up shows."""
+def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, int] = (H, W), actor: str | None = None) -> Segment:
+    """Segment i of actor "car-<i % 3>" (or ``actor``); frames random, so any frame mix-up shows."""
     rng = np.random.default_rng(i if seed is None else seed)
     if labelled is None:
         labelled = rng.random(n) < 0.5
@@ -20,9 +20,10 @@ def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, i
     labelled = np.asarray(labelled, dtype=bool)
     n = len(labelled)
     episode, first = i // 7, 50 * i
+    actor = f"car-{i % 3}" if actor is None else actor
     return Segment(
-        segment_id=f"car-{i % 3}/{episode}/{first}",
-        actor_id=f"car-{i % 3}",
+        segment_id=f"{actor}/{episode}/{first}",
+        actor_id=actor,
         episode=episode,
         mode="lbb",
         stack=STACK,

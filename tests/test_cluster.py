@@ -174,8 +174,8 @@ def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_pat
                 s.put(key, payload)
             errors = []
             for key, payload in [
-                (keys.learner_ingest(run), b"junk"),
-                (keys.learner_ingest(run), bytes(65 * 1024 * 1024)),
+                (keys.learner_ingest(run, "car-0"), b"junk"),
+                (keys.learner_ingest(run, "car-0"), bytes(65 * 1024 * 1024)),
                 (keys.learner_report(run), b"\x80"),
             ]:
                 for reply in s.get(key, payload=payload, timeout=10):

@@ -5,7 +5,7 @@ encodes a segment, writes it there atomically (temporary file, fsync, rename, fs
 the directory) and returns: from then on the segment survives a crash of the actor.
 A background thread sends the spooled segments, oldest first, one at a time (a
 segment the learner refuses goes to the back of the line), as the payload of a query
-on ``lfi/<run>/learner/ingest`` and deletes a file only after a
+on ``lfi/<run>/learner/ingest/<actor id>`` and deletes a file only after a
 reply that decodes as an ack with ``durable`` set for that very segment id. Anything
 else (no learner, a timeout, an error reply, an undecodable reply) is retried with
 exponential back-off (`ShipperSettings`), logged once per change of state rather than
@@ -14,7 +14,7 @@ than for the back-off. A new shipper on an old spool re-sends what an earlier ru
 behind; the learner acks re-sent segments as duplicates, so delivery is at least
 once and storage exactly once. The actor's loop::
 
-    with SegmentShipper(session, run, run_dir / "spool" / actor_id) as shipper:
+    with SegmentShipper(session, run, run_dir / "spool" / actor_id, actor_id=actor_id) as shipper:
         for segment in segments:
             shipper.ship(segment)                  # returns after the fsync, never waits for the learner
         shipper.wait_empty(timeout=60.0)           # end of an iteration: all acked?
@@ -100,9 +100,11 @@ class SegmentShipper:
     uses its own querier on the caller's session, which must stay open until `close`.
     """
 
-    def __init__(self, session: zenoh.Session, run: str, spool_dir: str | os.PathLike, settings: ShipperSettings | None = None, *, start: bool = True):
+    def __init__(
+        self, session: zenoh.Session, run: str, spool_dir: str | os.PathLike, settings: ShipperSettings | None = None, *, actor_id: str, start: bool = True
+    ):
         self.settings = settings or ShipperSettings()
-        self.key = keys.learner_ingest(run)
+        self.key = keys.learner_ingest(run, actor_id)  # the learner takes only this actor's own segments here
         self.spool_dir = Path(spool_dir)
         self._session = session
         self.spool_dir.mkdir(parents=True, exist_ok=True)

@@ -38,6 +38,7 @@ import os
 import threading
 from collections import Counter
 from pathlib import Path
+from typing import cast
 
 import zenoh
 
@@ -59,9 +60,7 @@ LOG_EVERY_S = 10.0
 class WeightSubscriber:
     """See the module docstring."""
 
-    def __init__(
-        self, session: zenoh.Session, run: str, policy_kind: str, *, key_path: str | os.PathLike, max_version_jump: int = DEFAULT_MAX_VERSION_JUMP
-    ):
+    def __init__(self, session: zenoh.Session, run: str, policy_kind: str, *, key_path: str | os.PathLike, max_version_jump: int = DEFAULT_MAX_VERSION_JUMP):
         if max_version_jump < 1:
             raise ValueError(f"max_version_jump must be at least 1, got {max_version_jump}")
         self.session, self.run, self.key, self.policy_kind = session, run, keys.learner_weights(run), policy_kind
@@ -111,7 +110,7 @@ class WeightSubscriber:
         if data is None:
             return False
         try:
-            msg = decode_weights(self._verified(data))
+            msg = decode_weights(cast(bytes, self._verified(data)))  # the codec's decoders take any bytes-like view
         except (SignatureError, SigningKeyError) as e:
             return self._refuse("signature", str(e), policy)
         except CodecError as e:

@@ -302,7 +302,7 @@ def ingest_throughput(segments: int = 60, steps: int = 100) -> dict:
 
         worker = threading.Thread(target=serve, daemon=True)
         worker.start()
-        shipper = SegmentShipper(actor_session, "ibench", Path(d) / "spool")
+        shipper = SegmentShipper(actor_session, "ibench", Path(d) / "spool", actor_id="bench")
         start = time.perf_counter()
         for seg in batch:
             shipper.ship(seg)

@@ -24,7 +24,7 @@ import mmap
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -62,11 +62,17 @@ class SegmentStore:
     is truncated to the end of the last good record, so the next append starts on a
     record boundary. Damage in the middle is left in place and logged on each open,
     never rewritten, so opening a data set destroys nothing that could still be
-    examined. A record that passes its checksum yet does not decode is no accident of
-    storage but an incompatible writer: opening fails with `DatasetError` rather than
-    train on a silently smaller data set. One process writes a data set at a time (an
+    examined. A record that passes its checksum yet does not decode, or that ``admit``
+    refuses (a segment of another shape, stored by an older learner that did not
+    check), is skipped with a log line: one bad record never stops the learner. Only if
+    no record decodes at all does opening fail with `DatasetError`: that is an
+    incompatible writer, not a bad record. One process writes a data set at a time (an
     exclusive ``flock``, released by `close`). Segments are held in memory, fine for
     this project's data sets (at most ~100k steps).
+
+    ``admit(segment)``, if given, raises ValueError for a segment this data set does not
+    take (`services.learner.admission.DatasetSpec.check`): `add_payload` refuses it, and
+    opening skips a stored one.
 
     ``read_only=True`` opens an existing log for reading (`lfi export`), beside a
     learner that may still be appending: no lock, nothing truncated or written, and a
@@ -74,11 +80,13 @@ class SegmentStore:
     open. Either way `problems` holds one line per damaged, torn or skipped stretch.
     """
 
-    def __init__(self, path: str | os.PathLike, read_only: bool = False):
+    def __init__(self, path: str | os.PathLike, read_only: bool = False, admit: Callable[[Segment], None] | None = None):
         self.path = Path(path)
         self.log_path = self.path / LOG_NAME
         self.read_only = read_only
+        self.admit = admit
         self.problems: list[str] = []  # one line per stretch of the log with no usable segment
+        self._undecodable = 0  # records that pass their checksum and do not decode
         self._fd: int | None = None
         if read_only:
             if not self.log_path.is_file():
@@ -144,17 +152,22 @@ class SegmentStore:
             return False
         return self.add_payload(encode_segment(seg))[1]
 
-    def add_payload(self, payload: bytes) -> tuple[Segment, bool]:
+    def add_payload(self, payload: bytes, check: Callable[[Segment], None] | None = None) -> tuple[Segment, bool]:
         """Store the segment in ``payload`` (a segment message, as received) durably, as these very bytes.
 
         Decodes it once, which validates it, and writes ``payload`` unchanged: the log
         holds what the actor sent. Returns the stored segment and whether it is new
         (False: its id was already stored, nothing written). Raises
-        `common.codec.CodecError` for a payload that is not a valid segment, and OSError
-        if the disk refuses the write (then nothing of it remains in the log).
+        `common.codec.CodecError` for a payload that is not a valid segment, whatever
+        ValueError ``admit`` or ``check`` (its sender, say) raise for one this data set
+        does not take, and OSError if the disk refuses the write (then nothing of it
+        remains in the log).
         """
         payload = bytes(payload)  # no copy of bytes; the segment's arrays will be views of it
         seg = decode_segment(payload)  # read-only views of payload: exactly what a reopen gives back
+        for refuse in (check, self.admit):
+            if refuse is not None:
+                refuse(seg)
         if self._is_duplicate(seg):
             return self._segments[seg.segment_id], False
         self._append(payload)
@@ -236,6 +249,8 @@ class SegmentStore:
                 self._problem(f"damaged record at offset {pos} ({why}): skipped {nxt - pos} bytes to the next record")
                 skipped += nxt - pos
                 pos = nxt
+        if self._undecodable and not self._segments and not self.read_only:
+            raise DatasetError(f"{self.log_path}: none of its {self._undecodable} records decodes; was it written by an incompatible version?")
         if torn_at is not None and not self.read_only:
             os.ftruncate(fd, torn_at)
             os.fsync(fd)
@@ -244,15 +259,19 @@ class SegmentStore:
         return size
 
     def _load_record(self, payload: bytes, pos: int) -> bool:
-        """Keep the record's segment; False if it is skipped (read-only, and it does not decode)."""
+        """Keep the record's segment; False if it is skipped (it does not decode, or `admit` refuses it)."""
         try:
             seg = decode_segment(payload)
         except ValueError as e:
-            why = f"record at offset {pos} passes its checksum but does not decode ({e})"
-            if not self.read_only:
-                raise DatasetError(f"{self.log_path}: {why}; was it written by an incompatible version?") from e
-            self._problem(f"{why}: skipped {HEADER.size + len(payload)} bytes")
+            self._undecodable += 1
+            self._problem(f"record at offset {pos} passes its checksum but does not decode ({e}): skipped {HEADER.size + len(payload)} bytes")
             return False
+        if self.admit is not None:
+            try:
+                self.admit(seg)
+            except ValueError as e:
+                self._problem(f"record at offset {pos} does not fit this data set ({e}): skipped {HEADER.size + len(payload)} bytes")
+                return False
         if seg.segment_id in self._segments:
             log.warning("%s: segment %r stored twice (offset %d); keeping the first", self.log_path, seg.segment_id, pos)
             return True

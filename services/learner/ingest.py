@@ -1,13 +1,18 @@
 """The learner's side of durable segment delivery: the ingest queryable, acked only after the fsync.
 
-`IngestServer` declares the queryable on ``lfi/<run>/learner/ingest`` with a FIFO
-channel, so Zenoh's threads only enqueue the queries; the learner's loop thread calls
-`serve_pending` between training steps to hand each payload to the `SegmentStore`
-(which decodes it once, the validation, writes the received bytes as they are and
-fsyncs before it returns) and only then reply with an ack: ``stored`` for a new
-segment, ``duplicate`` for one already held (a re-send after a lost ack: acked so the
-actor deletes its spool file, not stored twice). A payload
-that does not decode gets an error reply and is counted and logged, never raised.
+`IngestServer` declares the queryable on ``lfi/<run>/learner/ingest/*`` (each actor
+sends on its own ``ingest/<id>``) with a FIFO channel, so Zenoh's threads only enqueue
+the queries; the learner's loop thread calls `serve_pending` between training steps to
+hand each payload to the `SegmentStore` (which decodes it once, the validation, writes
+the received bytes as they are and fsyncs before it returns) and only then reply with
+an ack: ``stored`` for a new segment, ``duplicate`` for one already held (a re-send
+after a lost ack: acked so the actor deletes its spool file, not stored twice). Before
+a byte is parsed, a payload must be no bigger than a segment of the data set's shape
+can be and within its sender's quota (services/learner/admission.py); once decoded,
+the segment must have the data set's shape and be the sender's own. A payload refused
+on any of these counts gets an error reply saying why, and is counted and logged
+(a line per reason every 10 s at most), never raised; the actor's shipper retries it
+later.
 Why the loop thread rather than a worker of its own: the store and the sampler are
 single-threaded, and the ``on_segment`` hook that indexes new samples can then touch
 the sampler without locks; an ack waits at most one training step (tens of ms, far
@@ -35,7 +40,9 @@ import zenoh
 
 from common import keys
 from common.codec import MAX_MESSAGE_BYTES, CodecError, encode_ack
+from common.logs import Throttled
 from common.segment import Segment
+from services.learner.admission import DatasetSpec, IngestQuota, SegmentRefused, check_sender
 from services.learner.dataset import SegmentStore
 
 log = logging.getLogger(__name__)
@@ -55,7 +62,15 @@ class IngestCounters:
     duplicates: int = 0
     """Segments already in the data set: acked again, not stored."""
     rejected: int = 0
-    """Payloads refused with an error reply (missing, oversized, not a valid segment)."""
+    """Payloads refused with an error reply, for any of the reasons below or none of them (no payload, a bad key)."""
+    oversized: int = 0
+    """Refused for their size, before they were parsed."""
+    over_quota: int = 0
+    """Refused because their sender was over its quota (it retries later)."""
+    invalid: int = 0
+    """Refused because they are not a valid segment message."""
+    mismatched: int = 0
+    """Valid segments refused: not of the data set's shape, or not their sender's own."""
     failed: int = 0
     """Valid segments the store could not write (an OSError); the actor retries them."""
 
@@ -65,13 +80,24 @@ class IngestServer:
 
     ``capacity`` bounds the queries waiting in the channel (past it, Zenoh's receiving
     thread blocks: back-pressure on the actors rather than unbounded memory);
-    ``max_payload`` refuses bigger segments before they are parsed.
+    ``max_payload`` refuses bigger segments before they are parsed (the store's
+    ``admit`` checks their shape, services/learner/admission.py); ``quota``, if given,
+    holds each actor to its share.
     """
 
-    def __init__(self, session: zenoh.Session, run: str, *, capacity: int = 256, max_payload: int = MAX_MESSAGE_BYTES["segment"]):
-        self.key = keys.learner_ingest(run)
-        self.max_payload = max_payload
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        *,
+        capacity: int = 256,
+        max_payload: int = MAX_MESSAGE_BYTES["segment"],
+        quota: IngestQuota | None = None,
+    ):
+        self.run, self.key = run, keys.all_learner_ingest(run)
+        self.max_payload, self.quota = max_payload, quota
         self._counters = IngestCounters()
+        self._log = Throttled(log)
         # complete=True: this one queryable holds the whole answer for its key.
         self._queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(capacity), complete=True)
         log.info("serving ingest on %s", self.key)
@@ -108,27 +134,44 @@ class IngestServer:
                 on_segment(*result)
         return handled
 
+    @classmethod
+    def for_dataset(cls, session: zenoh.Session, run: str, spec: DatasetSpec, quota: IngestQuota) -> IngestServer:
+        """The learner's server: payloads capped at the largest segment of the data set's shape, each actor held to ``quota``."""
+        return cls(session, run, max_payload=spec.max_payload_bytes, quota=quota)
+
     def _answer(self, query: zenoh.Query, store: SegmentStore) -> tuple[Segment, bool] | None:
+        try:
+            sender = keys.parse_learner_ingest(self.run, str(query.key_expr))
+        except keys.KeyNameError as e:
+            self._reject(query, "key", str(e))
+            return None
         payload = query.payload
         if payload is None or len(payload) == 0:
-            self._reject(query, "no payload")
+            self._reject(query, "empty", f"no payload from {sender}")
             return None
         if len(payload) > self.max_payload:
             # Checked on the ZBytes, before copying it out.
-            self._reject(query, f"payload of {len(payload)} bytes, over the {self.max_payload}-byte cap")
+            self._reject(query, "oversized", f"a payload of {len(payload)} bytes from {sender}, over the {self.max_payload}-byte cap")
+            return None
+        why = None if self.quota is None else self.quota.charge(sender, len(payload))
+        if why is not None:
+            self._reject(query, "over_quota", why)
             return None
         try:
             # Decoded once (the validation) and stored as the very bytes received; durable (fsynced) when it returns.
-            segment, added = store.add_payload(payload.to_bytes())
+            segment, added = store.add_payload(payload.to_bytes(), check=lambda seg: check_sender(seg, sender))
+        except SegmentRefused as e:
+            self._reject(query, "mismatched", f"from {sender}: {e}")
+            return None
         except CodecError as e:
-            self._reject(query, str(e))
+            self._reject(query, "invalid", f"from {sender}: {e}")
             return None
         except OSError as e:
             self._counters.failed += 1
             log.error("could not store a segment: %s; the actor will re-send it", e)
             _send(query.reply_err, f"learner could not store the segment: {e}"[:500].encode())
             return None
-        _send(query.reply, self.key, encode_ack(segment.segment_id, stored=added, duplicate=not added))
+        _send(query.reply, query.key_expr, encode_ack(segment.segment_id, stored=added, duplicate=not added))
         if added:
             self._counters.stored += 1
         else:
@@ -136,11 +179,12 @@ class IngestServer:
             log.debug("segment %r re-sent; acked as a duplicate", segment.segment_id)
         return segment, added
 
-    def _reject(self, query: zenoh.Query, reason: str) -> None:
+    def _reject(self, query: zenoh.Query, reason: str, why: str) -> None:
         self._counters.rejected += 1
-        log.warning("refused a payload on %s: %s", query.key_expr, reason)
-        _send(query.reply_err, f"refused: {reason}"[:500].encode())
-        return
+        if reason in _COUNTED:
+            setattr(self._counters, reason, getattr(self._counters, reason) + 1)
+        self._log.log(logging.WARNING, reason, "refused a segment (%s): %s", reason.replace("_", " "), why)
+        _send(query.reply_err, f"refused: {why}"[:500].encode())
 
     def close(self) -> None:
         """Undeclare the queryable; queries still queued get an error reply so their senders retry at once."""
@@ -156,6 +200,10 @@ class IngestServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_COUNTED = ("oversized", "over_quota", "invalid", "mismatched")
+"""Refusal reasons with a counter of their own in `IngestCounters`."""
 
 
 def _send(reply, *args) -> None:

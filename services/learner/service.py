@@ -3,8 +3,11 @@
 It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
 `Learner`, and answers four keys:
 
-- ``learner/ingest`` (query): a segment; the reply is the acknowledgement, sent after
-  the segment is durable (`IngestServer`); duplicates are acknowledged, stored once.
+- ``learner/ingest/<actor>`` (query): a segment; the reply is the acknowledgement, sent
+  after the segment is durable (`IngestServer`); duplicates are acknowledged, stored
+  once; a segment not of the data set's shape, not its sender's, too big or over its
+  sender's quota is refused (services/learner/admission.py), and so is a stored
+  record that does not fit when the data set is opened.
 - ``learner/weights``: every new version is put here, signed with the run's key
   (``runs/<run>/signing/``, made on the first start and kept on ``--resume``;
   common/signing.py), and a queryable returns the latest (late joiners, restarted actors).
@@ -63,6 +66,7 @@ from common.segment import Segment
 from common.settings import CONFIG_NAME, dump
 from common.signing import WeightsSigner
 from common.weights import fingerprint
+from services.learner.admission import DatasetSpec, IngestQuota
 from services.learner.dataset import SegmentStore
 from services.learner.ingest import IngestServer
 from services.learner.learner import Learner
@@ -91,13 +95,14 @@ class LearnerService:
         dump(self.settings, self.run_dir / CONFIG_NAME)
         self.metrics_path = metrics_path
         self.signer = WeightsSigner.for_run(self.run_dir, self.run_name)
-        self.store = SegmentStore(self.run_dir / "dataset")
+        spec = DatasetSpec.of(self.s.learner.model, self.settings.ingest)
+        self.store = SegmentStore(self.run_dir / "dataset", admit=spec.check)
         self.learner = Learner(self.s.learner, self.store)
         if resume:
             self.learner.restore(self.run_dir / "checkpoints")
         self.stop = threading.Event()
         self._token = declare_alive(session, self.run_name, "learner", "main")
-        self.ingest = IngestServer(session, self.run_name)
+        self.ingest = IngestServer.for_dataset(session, self.run_name, spec, IngestQuota(self.settings.ingest))
         self._weights_key, self._schedule_key = keys.learner_weights(self.run_name), keys.learner_schedule(self.run_name)
         self._weights_q = session.declare_queryable(self._weights_key, zenoh.handlers.FifoChannel(64), complete=True)
         self._schedule_q = session.declare_queryable(self._schedule_key, zenoh.handlers.FifoChannel(64), complete=True)
@@ -333,6 +338,8 @@ class LearnerService:
             "ingest/stored": c.stored,
             "ingest/duplicates": c.duplicates,
             "ingest/rejected": c.rejected,
+            "ingest/over_quota": c.over_quota,
+            "ingest/mismatched": c.mismatched,
             "actors/alive": len(self.actors),
             **{f"losses/{k}": v for k, v in self.learner.last_terms.items()},
             **{f"lag/{k}": v for k, v in _lag_stats(self.lags).items()},

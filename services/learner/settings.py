@@ -199,6 +199,25 @@ class ExperimentSettings:
         return Path(self.runs_dir) / str(self.run)
 
 
+@dataclass
+class IngestSettings:
+    """What the learner admits into its data set, per segment and per actor (services/learner/admission.py)."""
+
+    max_segment_steps: int = 3000
+    """Longest segment taken, steps (a segment never spans episodes, 600 steps at the default 120 s and 5 Hz); with the
+    data set's frame shape it sets the byte cap a segment is refused by before it is parsed (21 MB for 84x84 frames)."""
+    quota_window_s: float = 60.0
+    """The window each actor's quota counts over, s."""
+    quota_segments: int = 1000
+    """Segments one actor may send per window (re-sends included); past it the actor is told to retry later."""
+    quota_mb: float = 512.0
+    """Megabytes one actor may send per window (the fastest simulator here, demonstrating, sends about 170)."""
+
+    def __post_init__(self):
+        if self.max_segment_steps < 1 or self.quota_segments < 1 or not (self.quota_window_s > 0 and self.quota_mb > 0):
+            raise ValueError(f"ingest settings must be positive: {self}")
+
+
 class Schedule(enum.StrEnum):
     """How the learner paces the actors."""
 
@@ -225,6 +244,8 @@ class LearnerServiceSettings:
     """Drop an actor from a phase when it has not reported this long after the phase began, s."""
     publish_every: int = 200
     """async: gradient steps between published versions."""
+    ingest: IngestSettings = field(default_factory=IngestSettings, metadata=panel("Ingest"))
+    """What the learner admits: the longest segment and each actor's quota."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the learner joins the bus."""
 

@@ -42,7 +42,9 @@ def two_clients(router):
 def test_keys_follow_the_design_table():
     assert keys.actor_state("r1", "car-0") == "lfi/r1/actor/car-0/state"
     assert keys.overseer_command("r1", "car-0") == "lfi/r1/overseer/car-0/command"
-    assert keys.learner_ingest("r1") == "lfi/r1/learner/ingest"
+    assert keys.learner_ingest("r1", "car-0") == "lfi/r1/learner/ingest/car-0"
+    assert keys.parse_learner_ingest("r1", keys.learner_ingest("r1", "car-0")) == "car-0"
+    assert zenoh.KeyExpr(keys.all_learner_ingest("r1")).includes(keys.learner_ingest("r1", "car-7"))
     assert keys.learner_weights("r1") == "lfi/r1/learner/weights"
     assert keys.metrics("r1", "learner", "main") == "lfi/r1/learner/main/metrics"
     assert keys.alive("r1", "actor", "car-0") == "lfi/r1/alive/actor/car-0"
@@ -69,7 +71,9 @@ def test_unsafe_names_are_refused(name):
     with pytest.raises(keys.KeyNameError):
         keys.actor_state("r1", name)
     with pytest.raises(keys.KeyNameError):
-        keys.learner_ingest(name)
+        keys.learner_ingest(name, "car-0")
+    with pytest.raises(keys.KeyNameError):
+        keys.learner_ingest("r1", name)
 
 
 @pytest.mark.parametrize("name", ["car-0", "x" * 128, "racetrack-lbb_s0.2024-01-01T12:00", "e@mail", "über"])

@@ -136,13 +136,22 @@ def test_damaged_middle_record_is_skipped_and_the_rest_kept(tmp_path, caplog, wh
         assert sorted(store.ids()) == sorted(s.segment_id for s in segs)
 
 
-def test_checksummed_record_that_does_not_decode_stops_the_open(tmp_path):
-    fill(tmp_path, 2)
+def test_checksummed_record_that_does_not_decode_is_skipped_and_a_log_of_nothing_else_stops_the_open(tmp_path, caplog):
+    segs = fill(tmp_path, 2)
     payload = b"\x81\xa1v\x63"  # {"v": 99}: valid msgpack, valid crc, not a segment
     with open(tmp_path / LOG_NAME, "ab") as f:
         f.write(HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload)
-    with pytest.raises(DatasetError, match="passes its checksum but does not decode"):
-        SegmentStore(tmp_path)
+    with caplog.at_level(logging.WARNING), SegmentStore(tmp_path) as store:
+        assert store.ids() == [s.segment_id for s in segs]
+        assert len(store.problems) == 1 and "passes its checksum but does not decode" in caplog.text
+        assert store.add(make_segment(5))  # appended after the bad record, which stays in place
+    with SegmentStore(tmp_path) as store:
+        assert len(store) == 3
+    only_bad = tmp_path / "only-bad"
+    only_bad.mkdir()
+    (only_bad / LOG_NAME).write_bytes(HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload)
+    with pytest.raises(DatasetError, match="none of its 1 records decodes"):
+        SegmentStore(only_bad)
 
 
 def test_one_writer_at_a_time(tmp_path):

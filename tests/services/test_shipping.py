@@ -13,17 +13,24 @@ import threading
 import pytest
 import zenoh
 
+import factories
 from common import keys
 from common.bus import open_session
 from common.codec import CodecError, encode_ack, encode_segment
-from factories import log_records, make_segment, record_offsets
+from factories import log_records, record_offsets
 from services.actor.shipper import SPOOL_SUFFIX, SegmentShipper, ShipperSettings, SpoolError, spool_name
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
 from services.learner.ingest import IngestServer
 from zenoh_helpers import RouterThread, wait_until
 
 RUN = "ship-test"
+ACTOR = "car-0"
+"""Every segment here is this actor's: the learner takes on an actor's ingest key only that actor's segments."""
 FAST = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.2)
+
+
+def make_segment(i: int, **kw):
+    return factories.make_segment(i, actor=ACTOR, **kw)
 
 
 def next_query(queryable, timeout: float = 5.0) -> zenoh.Query:
@@ -90,7 +97,7 @@ def learner_session(router):
 def test_twenty_segments_are_stored_exactly_once_and_the_spool_empties(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(20)]
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segments:
                 assert shipper.ship(seg) == seg.segment_id
@@ -118,7 +125,7 @@ def test_a_segment_is_encoded_once_decoded_once_and_stored_as_sent(actor_session
     monkeypatch.setattr(codec, "_encode", lambda kind, obj: calls.update([f"encode {kind}"]) or encode(kind, obj))
     monkeypatch.setattr(codec, "_decode", lambda kind, data: calls.update([f"decode {kind}"]) or decode(kind, data))
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segments:
                 shipper.ship(seg)
@@ -131,7 +138,7 @@ def test_a_segment_is_encoded_once_decoded_once_and_stored_as_sent(actor_session
 
 def test_segments_wait_in_the_spool_until_a_learner_appears(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(6)]
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", ShipperSettings(backoff_initial_s=0.05, backoff_max_s=5.0)) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", ShipperSettings(backoff_initial_s=0.05, backoff_max_s=5.0), actor_id=ACTOR) as shipper:
         for seg in segments:
             shipper.ship(seg)
         # No queryable: nothing can be acked, and nothing is even sent.
@@ -150,7 +157,7 @@ def test_segments_wait_in_the_spool_until_a_learner_appears(actor_session, learn
 def test_a_learner_restart_mid_stream_loses_and_duplicates_nothing(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(24)]
     dataset = tmp_path / "dataset"
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, start=False, actor_id=ACTOR) as shipper:
         for seg in segments[:16]:
             shipper.ship(seg)
         learner = LearnerLoop(learner_session, dataset).start()
@@ -171,16 +178,16 @@ def test_a_learner_restart_mid_stream_loses_and_duplicates_nothing(actor_session
 def test_a_spool_sent_twice_is_stored_once_and_acked_twice(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(8)]
     first, second = tmp_path / "spool-a", tmp_path / "spool-b"
-    with SegmentShipper(actor_session, RUN, first, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, first, start=False, actor_id=ACTOR) as shipper:
         for seg in segments:
             shipper.ship(seg)
     # As if the learner stored these but its acks were lost: an actor with this copy re-sends them.
     shutil.copytree(first, second)
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, first, FAST) as a:
+        with SegmentShipper(actor_session, RUN, first, FAST, actor_id=ACTOR) as a:
             assert a.counters.resumed == 8
             assert a.wait_empty(timeout=10)
-        with SegmentShipper(actor_session, RUN, second, FAST) as b:
+        with SegmentShipper(actor_session, RUN, second, FAST, actor_id=ACTOR) as b:
             assert b.counters.resumed == 8
             assert b.wait_empty(timeout=10)
             assert b.counters.acked == 8
@@ -198,7 +205,7 @@ def test_a_stalled_learner_makes_the_actor_retry_without_duplicates(actor_sessio
     server = IngestServer(learner_session, RUN)
     try:
         settings = ShipperSettings(timeout_s=0.2, backoff_initial_s=0.02, backoff_max_s=0.05)
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper:
             shipper.ship(seg)
             # The learner's loop is busy elsewhere: queries pile up and time out.
             assert wait_until(lambda: shipper.counters.retries >= 2, timeout=5)
@@ -215,7 +222,7 @@ def test_a_stalled_learner_makes_the_actor_retry_without_duplicates(actor_sessio
 
 
 def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_serving(actor_session, learner_session, tmp_path):
-    key = keys.learner_ingest(RUN)
+    key = keys.learner_ingest(RUN, ACTOR)
     valid = encode_segment(make_segment(1))
     big = encode_segment(make_segment(2, n=40, hw=(32, 32)))
     payloads = {
@@ -236,7 +243,7 @@ def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_servi
         assert replies[0].err is not None
         assert learner.server.counters.rejected == len(payloads) + 1
         # Still serving: a valid segment from a shipper goes through.
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             shipper.ship(make_segment(1))
             assert shipper.wait_empty(timeout=5)
         counters = learner.server.counters
@@ -246,11 +253,14 @@ def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_servi
 
 
 def test_error_replies_are_retried_and_logged_once(actor_session, learner_session, tmp_path, caplog):
-    key = keys.learner_ingest(RUN)
+    key = keys.learner_ingest(RUN, ACTOR)
     queryable = learner_session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
     seg = make_segment(3)
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.01, backoff_max_s=0.02)
-    with caplog.at_level("WARNING", logger="services.actor.shipper"), SegmentShipper(actor_session, RUN, tmp_path / "spool", settings) as shipper:
+    with (
+        caplog.at_level("WARNING", logger="services.actor.shipper"),
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper,
+    ):
         shipper.ship(seg)
         refused = 0
         while refused < 5:  # a learner that refuses everything, then a bad ack, then a good one
@@ -274,11 +284,11 @@ def test_error_replies_are_retried_and_logged_once(actor_session, learner_sessio
 def test_a_refused_segment_does_not_hold_up_the_others(actor_session, learner_session, tmp_path):
     from common.codec import decode_segment
 
-    key = keys.learner_ingest(RUN)
+    key = keys.learner_ingest(RUN, ACTOR)
     queryable = learner_session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
     poison, *others = [make_segment(i) for i in range(4)]
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.01, backoff_max_s=0.02)
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, start=False, actor_id=ACTOR) as shipper:
         for seg in [poison, *others]:
             shipper.ship(seg)
         shipper.start()
@@ -303,7 +313,7 @@ def test_a_refused_segment_does_not_hold_up_the_others(actor_session, learner_se
 def test_the_spool_is_durable_files_named_by_hash(actor_session, tmp_path):
     spool = tmp_path / "spool"
     segs = [make_segment(i) for i in range(3)]
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         for seg in segs:
             shipper.ship(seg)
         shipper.ship(segs[0])  # the same id again: one file, one pending entry
@@ -316,11 +326,11 @@ def test_the_spool_is_durable_files_named_by_hash(actor_session, tmp_path):
 
 def test_start_up_clears_torn_writes_and_sets_bad_files_aside(actor_session, tmp_path):
     spool = tmp_path / "spool"
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         shipper.ship(make_segment(0))
     (spool / ".x.seg.1.2.tmp").write_bytes(b"half a segm")
     (spool / ("0" * 40 + SPOOL_SUFFIX)).write_bytes(b"not a segment")
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         assert shipper.pending() == 1 and shipper.counters.resumed == 1
     assert not list(spool.glob("*.tmp")) and not list(spool.glob(".*.tmp"))
     assert [p.name for p in spool.glob("*.bad")] == ["0" * 40 + ".bad"]
@@ -329,7 +339,7 @@ def test_start_up_clears_torn_writes_and_sets_bad_files_aside(actor_session, tmp
 def test_invalid_segments_are_refused_before_spooling(actor_session, tmp_path):
     bad = make_segment(0)
     bad.speed = bad.speed[:-1]  # one step short: does not validate
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR) as shipper:
         with pytest.raises(CodecError):
             shipper.ship(bad)
         assert shipper.pending() == 0
@@ -337,6 +347,6 @@ def test_invalid_segments_are_refused_before_spooling(actor_session, tmp_path):
 
 
 def test_one_shipper_per_spool(actor_session, tmp_path):
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False), pytest.raises(SpoolError):
-        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False)
-    SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False).close()  # released by close
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR), pytest.raises(SpoolError):
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR)
+    SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR).close()  # released by close

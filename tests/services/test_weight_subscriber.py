@@ -1,15 +1,20 @@
-"""The actor's weight subscriber over a real router: it swaps in weights built for its model and
-refuses, by their fingerprint, weights built for another architecture before a tensor is read."""
+"""The actor's weight subscriber over a real router: it swaps in signed weights built for its model and
+refuses, each counted by reason, weights built for another architecture (by their fingerprint, before a
+tensor is read), weights not signed by the run's key or altered by one bit, versions too far ahead, and
+tensors out of range; after every refusal the policy drives the version it had."""
 
+import numpy as np
 import pytest
+import torch
 
 from common import keys
 from common.bus import open_session, put_reliable
 from common.codec import encode_weights
 from common.models import ModelSettings, build_model
+from common.signing import WeightsSigner, public_key_path
 from common.weights import fingerprint, to_named_tensors
 from services.actor.policies import LearnedPolicy
-from services.actor.service import WeightSubscriber
+from services.actor.weight_subscriber import WeightSubscriber
 from zenoh_helpers import RouterThread, wait_until
 
 RUN = "weights-test"
@@ -22,6 +27,16 @@ def router():
         yield r
 
 
+@pytest.fixture
+def run_dir(tmp_path):
+    return tmp_path / RUN
+
+
+@pytest.fixture
+def signer(run_dir):
+    return WeightsSigner.for_run(run_dir, RUN)
+
+
 def _deliver(router, subscriber: WeightSubscriber, policy: LearnedPolicy, data: bytes) -> bool:
     """Put ``data`` on the weights key and let the subscriber take it, as the actor's loop does between steps."""
     with open_session(router.client_options()) as learner:
@@ -30,23 +45,123 @@ def _deliver(router, subscriber: WeightSubscriber, policy: LearnedPolicy, data: 
     return subscriber.update(policy)
 
 
-def test_weights_for_the_model_load_and_other_architectures_are_refused_by_fingerprint(router):
+def _weights(model, version: int, scale: float = 1.0) -> bytes:
+    """The unsigned weights message of ``model``'s parameters times ``scale``, as ``version``."""
+    copy = build_model(model.settings)
+    copy.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        for p in copy.parameters():
+            p.mul_(scale)
+    return encode_weights(to_named_tensors(copy, version), copy.settings.policy, fingerprint(copy))
+
+
+def _same_weights(policy: LearnedPolicy, model) -> bool:
+    return all(torch.equal(a, b) for a, b in zip(policy.model.state_dict().values(), model.state_dict().values()))
+
+
+def test_weights_for_the_model_load_and_other_architectures_are_refused_by_fingerprint(router, run_dir, signer):
     policy = LearnedPolicy(SMALL)
     refusals = []
     with open_session(router.client_options()) as actor:
-        sub = WeightSubscriber(actor, RUN, "branched")
+        sub = WeightSubscriber(actor, RUN, "branched", key_path=public_key_path(run_dir))
         sub.on_refused = refusals.append
         same = build_model(SMALL)
         assert fingerprint(same) == policy.fingerprint
-        assert _deliver(router, sub, policy, encode_weights(to_named_tensors(same, 3), "branched", fingerprint(same)))
+        assert _deliver(router, sub, policy, signer.sign(_weights(same, 3)))
         assert policy.version == 3 and sub.refused == 0
 
         wider = build_model(ModelSettings(**{**SMALL.__dict__, "hidden": 32}))
-        assert not _deliver(router, sub, policy, encode_weights(to_named_tensors(wider, 4), "branched", fingerprint(wider)))
+        assert not _deliver(router, sub, policy, signer.sign(_weights(wider, 4)))
         assert policy.version == 3 and sub.refused == 1
         assert "another architecture" in refusals[-1] and fingerprint(wider)[:12] in refusals[-1]
 
         # The right tensors under a fingerprint that does not describe them: refused too.
-        assert not _deliver(router, sub, policy, encode_weights(to_named_tensors(same, 5), "branched", "0" * 64))
-        assert policy.version == 3 and sub.refused == 2
+        bad = signer.sign(encode_weights(to_named_tensors(same, 5), "branched", "0" * 64))
+        assert not _deliver(router, sub, policy, bad)
+        assert policy.version == 3 and sub.refusals == {"fingerprint": 2}
+        sub.close()
+
+
+def test_forged_unsigned_and_one_bit_altered_weights_are_refused_and_the_last_good_version_drives(router, run_dir, tmp_path, signer):
+    policy = LearnedPolicy(SMALL)
+    good, other = build_model(SMALL), build_model(SMALL)
+    stranger = WeightsSigner.for_run(tmp_path / "stranger", RUN)  # a key pair of its own, same run name
+    with open_session(router.client_options()) as actor:
+        sub = WeightSubscriber(actor, RUN, "branched", key_path=public_key_path(run_dir))
+        assert _deliver(router, sub, policy, signer.sign(_weights(good, 1)))
+        rng = np.random.default_rng(0)
+        attempts = [stranger.sign(_weights(other, 2)), _weights(other, 2)]  # forged, unsigned
+        for _ in range(8):  # one flipped bit anywhere: header, signature, version, a tensor
+            signed = bytearray(signer.sign(_weights(other, 2)))
+            bit = int(rng.integers(len(signed) * 8))
+            signed[bit // 8] ^= 1 << (bit % 8)
+            attempts.append(bytes(signed))
+        for data in attempts:
+            assert not _deliver(router, sub, policy, data)
+        assert sub.refusals == {"signature": 10} and sub.refused == 10
+        assert policy.version == 1 and _same_weights(policy, good)
+        # Weights of another run, signed with this run's own key: refused as well.
+        elsewhere = WeightsSigner.for_run(run_dir, "another-run")
+        assert not _deliver(router, sub, policy, elsewhere.sign(_weights(other, 2)))
+        assert sub.refusals["signature"] == 11 and policy.version == 1
+        # The genuine next version still goes through.
+        assert _deliver(router, sub, policy, signer.sign(_weights(other, 2)))
+        assert policy.version == 2 and _same_weights(policy, other)
+        sub.close()
+
+
+def test_a_stray_huge_version_is_refused_and_a_learner_really_ahead_is_followed(router, run_dir, signer):
+    policy = LearnedPolicy(SMALL)
+    model = build_model(SMALL)
+    with open_session(router.client_options()) as actor:
+        sub = WeightSubscriber(actor, RUN, "branched", key_path=public_key_path(run_dir), max_version_jump=100)
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 0)))  # a fresh actor takes any first version
+        assert not _deliver(router, sub, policy, signer.sign(_weights(model, 2**62)))
+        assert sub.refusals == {"jump": 1} and policy.version == 0
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 1)))  # not masked by it
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 101)))  # 100 ahead: within the bound
+        # After a long partition the learner is 500 versions on: refused once, then confirmed by its successor.
+        assert not _deliver(router, sub, policy, signer.sign(_weights(model, 601)))
+        assert not _deliver(router, sub, policy, signer.sign(_weights(model, 601)))  # announced again: ignored, not counted
+        assert sub.refusals == {"jump": 2} and policy.version == 101 and sub.unconfirmed == 601
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 602)))
+        assert policy.version == 602 and sub.unconfirmed is None
+        sub.close()
+
+
+def test_weights_out_of_range_are_refused_at_load_and_not_taken_again(router, run_dir, signer):
+    full = ModelSettings(policy="subgoal")  # the size actors drive: 84x84 frames, 256-wide layers
+    policy = LearnedPolicy(full)
+    model = build_model(full)
+    with open_session(router.client_options()) as actor:
+        sub = WeightSubscriber(actor, RUN, "subgoal", key_path=public_key_path(run_dir))
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 0)))
+        # ×10⁶ (finite): the weights that once turned the policy's output NaN; past the 1e3 a weight may have.
+        assert not _deliver(router, sub, policy, signer.sign(_weights(model, 1, scale=1e6)))
+        assert sub.refusals == {"tensors": 1} and policy.version == 0 and _same_weights(policy, model)
+        assert policy.refused_up_to == 1
+        assert not _deliver(router, sub, policy, signer.sign(_weights(model, 1)))  # the refused version is never taken
+        assert sub.refused == 1 and policy.version == 0
+        # Within the cap, every weight 1e3: the network's outputs overflow on the probe frames.
+        flat = build_model(full)
+        with torch.no_grad():
+            for p in flat.parameters():
+                p.fill_(1e3)
+        assert not _deliver(router, sub, policy, signer.sign(_weights(flat, 2)))
+        assert sub.refusals == {"tensors": 2} and policy.version == 0 and _same_weights(policy, model)
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 3)))
+        sub.close()
+
+
+def test_no_public_key_yet_refuses_weights_until_the_learner_has_made_it(router, tmp_path):
+    policy = LearnedPolicy(SMALL)
+    model = build_model(SMALL)
+    run_dir = tmp_path / "later"
+    with open_session(router.client_options()) as actor:
+        sub = WeightSubscriber(actor, RUN, "branched", key_path=public_key_path(run_dir))
+        early = WeightsSigner.for_run(tmp_path / "elsewhere", RUN).sign(_weights(model, 0))
+        assert not _deliver(router, sub, policy, early)
+        assert sub.refusals == {"signature": 1}
+        signer = WeightsSigner.for_run(run_dir, RUN)  # the learner starts and makes the run's key
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 0)))
         sub.close()
