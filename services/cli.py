@@ -11,6 +11,7 @@ from common.options import settings_command
 from services.actor.cli import actor_command, estop_command
 from services.lab.bench import bench_command
 from services.lab.cli import experiment_command, rollout_command
+from services.lab.fuzz import fuzz_command
 from services.lab.sweep_cli import report_command, sweep_command
 from services.lab.up import UpSettings, up_command
 from services.learner.cli import export_command, learner_command
@@ -34,6 +35,7 @@ app.command("actor")(actor_command)
 app.command("estop")(estop_command)
 app.command("monitor")(monitor_command)
 app.command("bench")(bench_command)
+app.command("fuzz")(fuzz_command)
 app.command("up")(settings_command(UpSettings)(up_command))
 app.command("export")(export_command)
 

@@ -4,7 +4,6 @@ Imported as ``factories`` (tests/conftest.py's folder is on sys.path)."""
 
 import numpy as np
 
-from common import codec
 from common.segment import Segment
 from services.learner.dataset import HEADER, LOG_NAME
 
@@ -90,18 +89,3 @@ def record_offsets(path) -> list[int]:
 def log_records(dataset_dir) -> int:
     """Records physically in a data set's log file: a duplicate would be a second record, even though a reopen hides it."""
     return len(record_offsets(dataset_dir / LOG_NAME)) - 1
-
-
-def reencode(kind: str, obj) -> bytes:
-    """Encode a decoded message of `kind` again, through the codec's encoder for that kind."""
-    if kind == "state":
-        return codec.encode_state(obj.actor_id, obj.episode, obj.features, obj.extra, policy_version=obj.policy_version, driver=obj.driver)
-    if kind == "verdict":
-        return codec.encode_verdict(*obj)
-    if kind == "ack":
-        return codec.encode_ack(obj.segment_id, obj.stored, obj.duplicate, obj.reason)
-    if kind == "metrics":
-        return codec.encode_metrics(obj.role, obj.id, obj.values)
-    if kind == "weights":
-        return codec.encode_weights(obj.payload, obj.policy, obj.fingerprint)
-    return getattr(codec, f"encode_{kind}")(obj)
