@@ -46,8 +46,10 @@ def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
     assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
     ingest = {"max-segment-steps", "quota-window-s", "quota-segments", "quota-mb"}
-    assert learner.keys() - experiment.keys() == {"schedule", "min-actors", "phase-timeout", "publish-every", "connect", "listen", "zenoh-mode", "zenoh-config"} | ingest
-    assert up.keys() - experiment.keys() == {"actors", "schedule", "phase-timeout", "publish-every", "port", "viewer", "connect", "id-prefix", "weights-key"} | ingest
+    bus = {"connect", "listen", "zenoh-mode", "zenoh-config"}
+    assert learner.keys() - experiment.keys() == {"schedule", "min-actors", "phase-timeout", "publish-every"} | bus | ingest
+    launcher = {"actors", "port", "viewer", "connect", "id-prefix", "weights-key"}
+    assert up.keys() - experiment.keys() == {"schedule", "phase-timeout", "publish-every"} | launcher | ingest
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 
