@@ -33,7 +33,9 @@ def test_the_multi_host_recipe_runs_as_written_on_two_loopback_routers(tmp_path)
         host_a.start("overseer", "overseer", "--run", "r1", "--connect", a_local, token=("overseer", "sim"))
         # host B: its own router, meshed with host A's
         host_b.start("router", "router", "--listen", b_local, "--connect", a_lan, stop_last=True)
-        actors = up("--connect", b_local, "--run", "r1", "--actors", "2", "--id-prefix", "host-b", "--scenario", "racetrack", "--runs-dir", str(tmp_path / "b"))
+        key = str(tmp_path / "a" / "r1" / "signing" / "weights.pub")  # the learner makes it; two real hosts copy it
+        actors = up("--connect", b_local, "--run", "r1", "--actors", "2", "--id-prefix", "host-b", "--scenario", "racetrack", "--runs-dir", str(tmp_path / "b"),
+                    "--weights-key", key)  # fmt: skip
         again = None
         try:
             host_a.wait_on_bus(["learner", "overseer"], timeout=120)
