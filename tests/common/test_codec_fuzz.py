@@ -32,3 +32,18 @@ def test_mutated_signed_weights_never_verify():
     tally = fuzz_signed_weights(SEEDS, 1000)
     assert tally.failures == 0, tally.examples
     assert (tally.mutations, tally.refused + tally.unchanged, tally.accepted) == (1000, 1000, tally.unchanged)
+
+
+def test_an_escaping_exception_is_counted_not_missed(monkeypatch):
+    from common import codec
+
+    real = codec.decode_ack
+
+    def leaky(data):
+        if len(data) % 2:
+            raise KeyError("a check nobody wrote")
+        return real(data)
+
+    monkeypatch.setattr(codec, "decode_ack", leaky)
+    tally = fuzz_kind("ack", SEEDS, 200)
+    assert tally.unexpected > 50 and tally.failures == tally.unexpected and "KeyError" in tally.examples[0]
