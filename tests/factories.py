@@ -2,6 +2,8 @@
 
 Imported as ``factories`` (tests/conftest.py's folder is on sys.path)."""
 
+import os
+
 import numpy as np
 
 from common.segment import Segment
@@ -89,3 +91,12 @@ def record_offsets(path) -> list[int]:
 def log_records(dataset_dir) -> int:
     """Records physically in a data set's log file: a duplicate would be a second record, even though a reopen hides it."""
     return len(record_offsets(dataset_dir / LOG_NAME)) - 1
+
+
+def fill_disk(path, leave: int):
+    """Fill the file system of `path` (a `small_disk`) with a ballast file until about `leave` bytes are free; returns the ballast (delete it to free them)."""
+    ballast = path / "ballast"
+    st = os.statvfs(path)
+    with open(ballast, "wb") as f:
+        f.write(bytes(max(st.f_bavail * st.f_frsize - leave, 0)))
+    return ballast

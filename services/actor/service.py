@@ -38,6 +38,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.backends import backend_kind
 from common.bus import declare_alive, put_latest, put_reliable
 from common.codec import (
     CameraMessage,
@@ -57,6 +58,7 @@ from common.codec import (
 from common.collection import BacktrackSettings
 from common.driving import Features, Verdict
 from common.models import ModelSettings
+from common.oversight import overseer_profile
 from common.seeding import demonstration_seed, iteration_seed
 from common.signing import public_key_path
 from services.actor.actor import Actor
@@ -67,6 +69,7 @@ from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.progress import PhaseProgress
 from services.actor.settings import ActorServiceSettings
 from services.actor.shipper import SegmentShipper
+from services.actor.steering_limit import policy_steering_limit
 from services.actor.weight_subscriber import WeightSubscriber
 
 log = logging.getLogger(__name__)
@@ -304,6 +307,8 @@ class ActorService:
         s = settings
         keys.validate_name(s.actor_id, "actor id")
         self.info = backend_info(s.vehicle)
+        self.assumed_jerk_mps3 = overseer_profile(backend_kind(s.vehicle.backend).overseer_profile).danger.policy_jerk_mps3
+        """What the overseer of this backend's scale assumes of the policy's steering (the actor holds it to that)."""
         self.model_settings = ModelSettings(
             policy=s.policy,
             encoder=s.encoder,
@@ -408,6 +413,9 @@ class ActorService:
             between_steps=None if demonstrating else self._between_steps,
             demonstration=SteeringNoise(s.noise, seed=s.seed) if demonstrating else None,
             silence_s=s.silence_s,
+            steering_limit=policy_steering_limit(
+                overseer_profile(backend_kind(s.vehicle.backend).overseer_profile).danger.policy_jerk_mps3, vehicle.control_hz
+            ),
         )
         log.info("iteration %d: %s for %.1f simulated minutes (seed %d)", schedule.iteration, schedule.phase, schedule.minutes, seed)
         self.link.policy_version = policy.version
@@ -429,10 +437,13 @@ class ActorService:
             done["verdict/rtt_p50_ms"],
             done["verdict/rtt_p99_ms"],
         )
+        said = 0.0
         while not self.shipper.wait_empty(timeout=1.0):
             if self.stop.is_set():
                 raise Stopped
-            log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+            if time.monotonic() - said >= 30.0:  # a learner whose disk is full can take long: no line per second
+                log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+                said = time.monotonic()
         values = {k: v for k, v in metrics.to_dict().items() if k != "kept"}
         report = ReportMessage(actor_id=s.actor_id, iteration=schedule.iteration, phase=schedule.phase, segments=cut, metrics=values)
         self._reports[(schedule.iteration, schedule.phase)] = report

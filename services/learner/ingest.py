@@ -40,6 +40,7 @@ import zenoh
 
 from common import keys
 from common.codec import MAX_MESSAGE_BYTES, CodecError, encode_ack
+from common.durable import DISK_FULL_REPLY, DiskFull
 from common.logs import Throttled
 from common.segment import Segment
 from services.learner.admission import DatasetSpec, IngestQuota, SegmentRefused, check_sender
@@ -72,7 +73,7 @@ class IngestCounters:
     mismatched: int = 0
     """Valid segments refused: not of the data set's shape, or not their sender's own."""
     failed: int = 0
-    """Valid segments the store could not write (an OSError); the actor retries them."""
+    """Valid segments the store could not write (an OSError; a full disk is answered "disk full: ..."); the actor retries them."""
 
 
 class IngestServer:
@@ -165,6 +166,11 @@ class IngestServer:
             return None
         except CodecError as e:
             self._reject(query, "invalid", f"from {sender}: {e}")
+            return None
+        except DiskFull as e:
+            # Its own reply, which actors wait out rather than retry at once; the store logs it once.
+            self._counters.failed += 1
+            _send(query.reply_err, f"{DISK_FULL_REPLY}{e}"[:500].encode())
             return None
         except OSError as e:
             self._counters.failed += 1
