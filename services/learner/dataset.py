@@ -23,7 +23,7 @@ import fcntl
 import logging
 import mmap
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +72,11 @@ class SegmentStore:
     of storage but an incompatible writer: opening fails with `DatasetError` rather
     than train on a silently smaller data set. An index that is missing (a data set
     from before it), damaged or contradicted by the log is rebuilt from the log.
+    ``admit(segment)``, if given, raises ValueError for a segment this data set does not
+    take (`services.learner.admission.DatasetSpec.check`: another frame shape, say):
+    `add_payload` refuses it, and opening skips a stored one with a line in `problems`
+    (stored by a learner that did not check, it would crash every training step),
+    leaving its bytes and index entry in place.
     One process writes a data set at a time (an exclusive ``flock``, released by
     `close`). Segments are held in memory, fine for this project's data sets (at most
     ~100k steps). A full disk raises `common.durable.DiskFull` from `add` (logged once
@@ -87,8 +92,9 @@ class SegmentStore:
     wrong with the index and `index_torn` a torn last entry.
     """
 
-    def __init__(self, path: str | os.PathLike, read_only: bool = False, accept_loss: bool = False):
+    def __init__(self, path: str | os.PathLike, read_only: bool = False, accept_loss: bool = False, admit: Callable[[Segment], None] | None = None):
         self.path = Path(path)
+        self.admit = admit
         self.log_path = self.path / LOG_NAME
         self.index_path = self.path / INDEX_NAME
         self.read_only = read_only
@@ -168,17 +174,22 @@ class SegmentStore:
             return False
         return self.add_payload(encode_segment(seg))[1]
 
-    def add_payload(self, payload: bytes) -> tuple[Segment, bool]:
+    def add_payload(self, payload: bytes, check: Callable[[Segment], None] | None = None) -> tuple[Segment, bool]:
         """Store the segment in ``payload`` (a segment message, as received) durably, as these very bytes.
 
         Decodes it once, which validates it, and writes ``payload`` unchanged: the log
         holds what the actor sent. Returns the stored segment and whether it is new
         (False: its id was already stored, nothing written). Raises
-        `common.codec.CodecError` for a payload that is not a valid segment, and OSError
-        if the disk refuses the write (then nothing of it remains in the log).
+        `common.codec.CodecError` for a payload that is not a valid segment, whatever
+        ValueError ``check`` (its sender, say) or ``admit`` raise for one this data set
+        does not take, and OSError if the disk refuses the write (then nothing of it
+        remains in the log).
         """
         payload = bytes(payload)  # no copy of bytes; the segment's arrays will be views of it
         seg = decode_segment(payload)  # read-only views of payload: exactly what a reopen gives back
+        for refuse in (check, self.admit):
+            if refuse is not None:
+                refuse(seg)
         if self._is_duplicate(seg):
             return self._segments[seg.segment_id], False
         self._append(payload, seg.segment_id)
@@ -314,6 +325,12 @@ class SegmentStore:
         if seg.segment_id in self._segments:
             log.warning("%s: segment %r stored twice (offset %d); keeping the first", self.log_path, seg.segment_id, pos)
             return seg
+        if self.admit is not None:
+            try:
+                self.admit(seg)
+            except ValueError as e:
+                self._problem(pos, f"record at offset {pos} does not fit this data set ({e}): skipped {HEADER.size + len(payload)} bytes")
+                return seg  # still the log's record, indexed as it is; only not trained on
         self._remember(seg)
         return seg
 

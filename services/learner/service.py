@@ -3,10 +3,14 @@
 It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
 `Learner`, and answers four keys:
 
-- ``learner/ingest`` (query): a segment; the reply is the acknowledgement, sent after
-  the segment is durable (`IngestServer`); duplicates are acknowledged, stored once.
-- ``learner/weights``: every new version is put here, and a queryable returns the
-  latest (late joiners, restarted actors).
+- ``learner/ingest/<actor>`` (query): a segment; the reply is the acknowledgement, sent
+  after the segment is durable (`IngestServer`); duplicates are acknowledged, stored
+  once; a segment not of the data set's shape, not its sender's, too big or over its
+  sender's quota is refused (services/learner/admission.py), and so is a stored
+  record that does not fit when the data set is opened.
+- ``learner/weights``: every new version is put here, signed with the run's key
+  (``runs/<run>/signing/``, made on the first start and kept on ``--resume``;
+  common/signing.py), and a queryable returns the latest (late joiners, restarted actors).
 - ``learner/schedule``: what the actors drive next, put on every change and returned
   by a queryable.
 - ``learner/report`` (query): an actor's account of a phase, sent once all its
@@ -62,7 +66,9 @@ from common.durable import DiskFull, disk_full_at
 from common.metrics import RolloutMetrics
 from common.segment import Segment
 from common.settings import CONFIG_NAME, dump
+from common.signing import WeightsSigner
 from common.weights import fingerprint
+from services.learner.admission import DatasetSpec, IngestQuota
 from services.learner.dataset import SegmentStore
 from services.learner.ingest import IngestServer
 from services.learner.learner import Learner
@@ -91,13 +97,15 @@ class LearnerService:
         with disk_full_at(self.run_dir / CONFIG_NAME):
             dump(self.settings, self.run_dir / CONFIG_NAME)
         self.metrics_path = metrics_path
-        self.store = SegmentStore(self.run_dir / "dataset")
+        self.signer = WeightsSigner.for_run(self.run_dir, self.run_name)
+        spec = DatasetSpec.of(self.s.learner.model, self.settings.ingest)
+        self.store = SegmentStore(self.run_dir / "dataset", admit=spec.check)
         self.learner = Learner(self.s.learner, self.store)
         if resume:
             self.learner.restore(self.run_dir / "checkpoints")
         self.stop = threading.Event()
         self._token = declare_alive(session, self.run_name, "learner", "main")
-        self.ingest = IngestServer(session, self.run_name)
+        self.ingest = IngestServer.for_dataset(session, self.run_name, spec, IngestQuota(self.settings.ingest))
         self._weights_key, self._schedule_key = keys.learner_weights(self.run_name), keys.learner_schedule(self.run_name)
         self._weights_q = session.declare_queryable(self._weights_key, zenoh.handlers.FifoChannel(64), complete=True)
         self._schedule_q = session.declare_queryable(self._schedule_key, zenoh.handlers.FifoChannel(64), complete=True)
@@ -172,7 +180,7 @@ class LearnerService:
 
     def publish_weights(self) -> None:
         payload = self.learner.weights()
-        self.weights_bytes = encode_weights(payload, self.s.policy, fingerprint(self.learner.model))
+        self.weights_bytes = self.signer.sign(encode_weights(payload, self.s.policy, fingerprint(self.learner.model)))
         put_reliable(self.session, self._weights_key, self.weights_bytes)
         log.info("published version %d (%.1f MB)", self.learner.version, len(self.weights_bytes) / 1e6)
 
@@ -337,6 +345,8 @@ class LearnerService:
             "ingest/stored": c.stored,
             "ingest/duplicates": c.duplicates,
             "ingest/rejected": c.rejected,
+            "ingest/over_quota": c.over_quota,
+            "ingest/mismatched": c.mismatched,
             "actors/alive": len(self.actors),
             **{f"losses/{k}": v for k, v in self.learner.last_terms.items()},
             **{f"lag/{k}": v for k, v in _lag_stats(self.lags).items()},

@@ -45,18 +45,12 @@ def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
     assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
-    assert learner.keys() - experiment.keys() == {
-        "schedule",
-        "min-actors",
-        "phase-timeout",
-        "publish-every",
-        "disk-full-wait",
-        "connect",
-        "listen",
-        "zenoh-mode",
-        "zenoh-config",
-    }
-    assert up.keys() - experiment.keys() == {"actors", "schedule", "phase-timeout", "publish-every", "disk-full-wait", "port", "viewer", "connect", "id-prefix"}
+    ingest = {"max-segment-steps", "quota-window-s", "quota-segments", "quota-mb"}
+    bus = {"connect", "listen", "zenoh-mode", "zenoh-config"}
+    learner_own = {"schedule", "min-actors", "phase-timeout", "publish-every", "disk-full-wait"}
+    assert learner.keys() - experiment.keys() == learner_own | bus | ingest
+    launcher = {"actors", "port", "viewer", "connect", "id-prefix", "weights-key"}
+    assert up.keys() - experiment.keys() == {"schedule", "phase-timeout", "publish-every", "disk-full-wait"} | launcher | ingest
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 

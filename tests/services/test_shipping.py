@@ -16,18 +16,25 @@ import time
 import pytest
 import zenoh
 
+import factories
 from common import keys
 from common.bus import open_session
 from common.codec import CodecError, encode_ack, encode_segment
 from common.durable import DiskFull, seal
-from factories import fill_disk, log_records, make_segment, record_offsets
+from factories import fill_disk, log_records, record_offsets
 from services.actor.shipper import SPOOL_SUFFIX, SegmentShipper, ShipperSettings, SpoolError, spool_name
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
 from services.learner.ingest import IngestServer
 from zenoh_helpers import RouterThread, wait_until
 
 RUN = "ship-test"
+ACTOR = "car-0"
+"""Every segment here is this actor's: the learner takes on an actor's ingest key only that actor's segments."""
 FAST = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.2)
+
+
+def make_segment(i: int, **kw):
+    return factories.make_segment(i, actor=ACTOR, **kw)
 
 
 def next_query(queryable, timeout: float = 5.0) -> zenoh.Query:
@@ -94,7 +101,7 @@ def learner_session(router):
 def test_twenty_segments_are_stored_exactly_once_and_the_spool_empties(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(20)]
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segments:
                 assert shipper.ship(seg) == seg.segment_id
@@ -122,7 +129,7 @@ def test_a_segment_is_encoded_once_decoded_once_and_stored_as_sent(actor_session
     monkeypatch.setattr(codec, "_encode", lambda kind, obj: calls.update([f"encode {kind}"]) or encode(kind, obj))
     monkeypatch.setattr(codec, "_decode", lambda kind, data: calls.update([f"decode {kind}"]) or decode(kind, data))
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segments:
                 shipper.ship(seg)
@@ -135,7 +142,7 @@ def test_a_segment_is_encoded_once_decoded_once_and_stored_as_sent(actor_session
 
 def test_segments_wait_in_the_spool_until_a_learner_appears(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(6)]
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", ShipperSettings(backoff_initial_s=0.05, backoff_max_s=5.0)) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", ShipperSettings(backoff_initial_s=0.05, backoff_max_s=5.0), actor_id=ACTOR) as shipper:
         for seg in segments:
             shipper.ship(seg)
         # No queryable: nothing can be acked, and nothing is even sent.
@@ -154,7 +161,7 @@ def test_segments_wait_in_the_spool_until_a_learner_appears(actor_session, learn
 def test_a_learner_restart_mid_stream_loses_and_duplicates_nothing(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(24)]
     dataset = tmp_path / "dataset"
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, start=False, actor_id=ACTOR) as shipper:
         for seg in segments[:16]:
             shipper.ship(seg)
         learner = LearnerLoop(learner_session, dataset).start()
@@ -175,16 +182,16 @@ def test_a_learner_restart_mid_stream_loses_and_duplicates_nothing(actor_session
 def test_a_spool_sent_twice_is_stored_once_and_acked_twice(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(8)]
     first, second = tmp_path / "spool-a", tmp_path / "spool-b"
-    with SegmentShipper(actor_session, RUN, first, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, first, start=False, actor_id=ACTOR) as shipper:
         for seg in segments:
             shipper.ship(seg)
     # As if the learner stored these but its acks were lost: an actor with this copy re-sends them.
     shutil.copytree(first, second)
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, first, FAST) as a:
+        with SegmentShipper(actor_session, RUN, first, FAST, actor_id=ACTOR) as a:
             assert a.counters.resumed == 8
             assert a.wait_empty(timeout=10)
-        with SegmentShipper(actor_session, RUN, second, FAST) as b:
+        with SegmentShipper(actor_session, RUN, second, FAST, actor_id=ACTOR) as b:
             assert b.counters.resumed == 8
             assert b.wait_empty(timeout=10)
             assert b.counters.acked == 8
@@ -203,7 +210,7 @@ def test_a_stalled_learner_makes_the_actor_retry_without_duplicates(actor_sessio
     server = IngestServer(learner_session, RUN)
     try:
         settings = ShipperSettings(timeout_s=0.2, backoff_initial_s=0.02, backoff_max_s=0.05)
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper:
             shipper.ship(seg)
             # The learner's loop is busy elsewhere: queries pile up and time out.
             assert wait_until(lambda: shipper.counters.retries >= 2, timeout=5)
@@ -220,7 +227,7 @@ def test_a_stalled_learner_makes_the_actor_retry_without_duplicates(actor_sessio
 
 
 def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_serving(actor_session, learner_session, tmp_path):
-    key = keys.learner_ingest(RUN)
+    key = keys.learner_ingest(RUN, ACTOR)
     valid = encode_segment(make_segment(1))
     big = encode_segment(make_segment(2, n=40, hw=(32, 32)))
     payloads = {
@@ -241,7 +248,7 @@ def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_servi
         assert replies[0].err is not None
         assert learner.server.counters.rejected == len(payloads) + 1
         # Still serving: a valid segment from a shipper goes through.
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             shipper.ship(make_segment(1))
             assert shipper.wait_empty(timeout=5)
         counters = learner.server.counters
@@ -251,11 +258,14 @@ def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_servi
 
 
 def test_error_replies_are_retried_and_logged_once(actor_session, learner_session, tmp_path, caplog):
-    key = keys.learner_ingest(RUN)
+    key = keys.learner_ingest(RUN, ACTOR)
     queryable = learner_session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
     seg = make_segment(3)
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.01, backoff_max_s=0.02)
-    with caplog.at_level("WARNING", logger="services.actor.shipper"), SegmentShipper(actor_session, RUN, tmp_path / "spool", settings) as shipper:
+    with (
+        caplog.at_level("WARNING", logger="services.actor.shipper"),
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper,
+    ):
         shipper.ship(seg)
         refused = 0
         while refused < 5:  # a learner that refuses everything, then a bad ack, then a good one
@@ -279,11 +289,11 @@ def test_error_replies_are_retried_and_logged_once(actor_session, learner_sessio
 def test_a_refused_segment_does_not_hold_up_the_others(actor_session, learner_session, tmp_path):
     from common.codec import decode_segment
 
-    key = keys.learner_ingest(RUN)
+    key = keys.learner_ingest(RUN, ACTOR)
     queryable = learner_session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
     poison, *others = [make_segment(i) for i in range(4)]
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.01, backoff_max_s=0.02)
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, start=False, actor_id=ACTOR) as shipper:
         for seg in [poison, *others]:
             shipper.ship(seg)
         shipper.start()
@@ -310,13 +320,13 @@ def flip_payload_byte(path, at: int = 100) -> None:
 
 def test_a_damaged_spool_file_is_set_aside_and_never_sent(actor_session, learner_session, tmp_path, caplog):
     spool, segs = tmp_path / "spool", [make_segment(i) for i in range(5)]
-    with SegmentShipper(actor_session, RUN, spool, FAST, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, FAST, start=False, actor_id=ACTOR) as shipper:
         for seg in segs:
             shipper.ship(seg)
     flip_payload_byte(spool / spool_name(segs[1].segment_id))  # a flipped bit: still decodes, as good-looking data
     (spool / spool_name(segs[2].segment_id)).write_bytes((spool / spool_name(segs[2].segment_id)).read_bytes()[:-7])
     with caplog.at_level(logging.ERROR, logger="services.actor.shipper"), LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, spool, FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, spool, FAST, actor_id=ACTOR) as shipper:
             assert shipper.counters.resumed == 3
             for_later = make_segment(9)
             shipper.ship(for_later)
@@ -336,7 +346,7 @@ def test_spool_files_from_before_checksums_are_still_sent(actor_session, learner
     for seg in segs:
         (spool / spool_name(seg.segment_id)).write_bytes(encode_segment(seg))  # how spool files were written before
     with caplog.at_level(logging.INFO, logger="services.actor.shipper"), LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, spool, FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, spool, FAST, actor_id=ACTOR) as shipper:
             assert shipper.wait_empty(timeout=10)
         assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segs)
     assert "3 spool files" in caplog.text and "without a checksum" in caplog.text
@@ -352,7 +362,7 @@ def test_a_learner_with_a_full_disk_makes_actors_wait_not_storm(actor_session, l
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.1, disk_full_wait_s=0.5)
     segs = [big_segment(i) for i in range(10)]
     with caplog.at_level(logging.INFO), LearnerLoop(learner_session, small_disk / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segs:
                 shipper.ship(seg)
@@ -375,7 +385,7 @@ def test_a_learner_with_a_full_disk_makes_actors_wait_not_storm(actor_session, l
 
 def test_the_actors_own_full_disk_says_where_and_spools_nothing_partial(actor_session, small_disk):
     spool = small_disk / "spool"
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         ballast = fill_disk(small_disk, leave=60_000)
         shipped = 0
         with pytest.raises(DiskFull, match=f"^disk full at {spool} "):
@@ -395,7 +405,7 @@ def test_the_actors_own_full_disk_says_where_and_spools_nothing_partial(actor_se
 def test_the_spool_is_durable_files_named_by_hash(actor_session, tmp_path):
     spool = tmp_path / "spool"
     segs = [make_segment(i) for i in range(3)]
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         for seg in segs:
             shipper.ship(seg)
         shipper.ship(segs[0])  # the same id again: one file, one pending entry
@@ -408,11 +418,11 @@ def test_the_spool_is_durable_files_named_by_hash(actor_session, tmp_path):
 
 def test_start_up_clears_torn_writes_and_sets_bad_files_aside(actor_session, tmp_path):
     spool = tmp_path / "spool"
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         shipper.ship(make_segment(0))
     (spool / ".x.seg.1.2.tmp").write_bytes(b"half a segm")
     (spool / ("0" * 40 + SPOOL_SUFFIX)).write_bytes(b"not a segment")
-    with SegmentShipper(actor_session, RUN, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         assert shipper.pending() == 1 and shipper.counters.resumed == 1
     assert not list(spool.glob("*.tmp")) and not list(spool.glob(".*.tmp"))
     assert [p.name for p in spool.glob("*.bad")] == ["0" * 40 + ".bad"]
@@ -421,7 +431,7 @@ def test_start_up_clears_torn_writes_and_sets_bad_files_aside(actor_session, tmp
 def test_invalid_segments_are_refused_before_spooling(actor_session, tmp_path):
     bad = make_segment(0)
     bad.speed = bad.speed[:-1]  # one step short: does not validate
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR) as shipper:
         with pytest.raises(CodecError):
             shipper.ship(bad)
         assert shipper.pending() == 0
@@ -429,9 +439,9 @@ def test_invalid_segments_are_refused_before_spooling(actor_session, tmp_path):
 
 
 def test_one_shipper_per_spool(actor_session, tmp_path):
-    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False), pytest.raises(SpoolError):
-        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False)
-    SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False).close()  # released by close
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR), pytest.raises(SpoolError):
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR)
+    SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR).close()  # released by close
 
 
 def test_the_actor_command_ends_on_its_own_full_disk_with_the_place_not_a_vehicle_error(router, small_disk, monkeypatch, capsys):
@@ -448,7 +458,7 @@ def test_the_actor_command_ends_on_its_own_full_disk_with_the_place_not_a_vehicl
 
     class FullDiskActor:  # stands in for the service: ship() inside the drive raises what the spool gives
         def __init__(self, session, settings):
-            self.shipper = SegmentShipper(session, settings.run, spool, start=False)
+            self.shipper = SegmentShipper(session, settings.run, spool, start=False, actor_id=settings.actor_id)
 
         def run(self, stop):
             try:
