@@ -9,7 +9,10 @@ This module owns the layout that `lfi credentials` and `lfi up` write
 - ``users.txt``: Zenoh's user/password dictionary (``user:password`` lines), read by the routers;
 - ``acl.json``: the routers' `access_control` block (`common.acl.access_control`);
 - ``ca.pem`` / ``ca.key``: the run's own certificate authority; ``router.pem`` / ``router.key``:
-  the certificate of the router that listens on TLS for other hosts.
+  the certificate of the router that listens on TLS for other hosts;
+- in a bundle for another host only, ``weights.pub``: a copy of the run's weights public
+  key (``runs/<run>/signing/weights.pub``, `common.signing`), which its actors verify
+  the learner's weights with.
 
 A process logs in with one credentials file (`BusSettings.credentials`, the
 ``--credentials`` option of every command): `apply_credentials` writes its user and
@@ -114,6 +117,11 @@ class Secrets:
     @property
     def router_key(self) -> Path:
         return self.root / "router.key"
+
+    @property
+    def weights_key(self) -> Path:
+        """A bundle's copy of the run's weights public key (`common.signing.public_key_path` on the learner's host)."""
+        return self.root / "weights.pub"
 
     def credentials_file(self, user: str) -> Path:
         return self.root / "users" / f"{user}.json"

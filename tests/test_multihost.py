@@ -1,8 +1,9 @@
 """The README's multi-host recipe on loopback, secured as by default: host A makes the run's secrets and a
-bundle for host B's actors, and runs its router (TLS towards "the LAN", here a second loopback port),
-learner and overseer, each as its own user; host B's router meshes with A's over TLS with the bundle, and
-its actors start by `lfi up --connect --secrets BUNDLE` with an id prefix. A second host B with the same
-prefix is refused; the table host B prints is the learner's, number for number."""
+bundle for host B's actors (their credentials and the run's weights public key), and runs its router (TLS
+towards "the LAN", here a second loopback port), learner and overseer, each as its own user; host B's
+router meshes with A's over TLS with the bundle, and its actors start by `lfi up --connect --secrets
+BUNDLE` with an id prefix and verify the learner's weights with the bundle's key. A second host B with the
+same prefix is refused; the table host B prints is the learner's, number for number."""
 
 import re
 import subprocess
@@ -34,6 +35,8 @@ def test_the_multi_host_recipe_runs_as_written_on_two_loopback_routers(tmp_path)
     assert made.returncode == 0, made.stderr
     secrets = Secrets(tmp_path / "a" / "r1" / "secrets")
     bundle = str(secrets.root / "bundles" / "host-b")  # what host B is handed (scp -rp)
+    # the bundle carries the run's weights public key, made with the key pair the learner will sign with
+    assert Secrets(Path(bundle)).weights_key.read_bytes() == (tmp_path / "a" / "r1" / "signing" / "weights.pub").read_bytes()
     login = {user: ("--credentials", str(secrets.credentials_file(user))) for user in ("learner", "overseer", "monitor")}
     with Cluster("r1", tmp_path / "a" / "logs") as host_a, Cluster("r1", tmp_path / "b" / "logs") as host_b:
         # host A: its router listens on loopback and, over TLS, on "the LAN" (here a second loopback port)
@@ -72,3 +75,6 @@ def test_the_multi_host_recipe_runs_as_written_on_two_loopback_routers(tmp_path)
     seeds = [re.search(r"seed (\d+)\)", (tmp_path / "b" / "r1" / "logs" / f"actor-{i}.log").read_text()).group(1) for i in range(2)]
     assert len(set(seeds)) == 2 and "0" not in seeds and "1" not in seeds  # hashed from the ids, not 0 and 1 as on every host
     assert "up: 2 services on the bus" in err and "\x1b" not in out + err
+    for i in range(2):  # each drove the learner's signed versions, verified with the bundle's key
+        log = (tmp_path / "b" / "r1" / "logs" / f"actor-{i}.log").read_text()
+        assert f"public key {bundle}/weights.pub" in log and "now driving version 1" in log and "refused" not in log

@@ -24,13 +24,17 @@ from typing import Protocol
 
 import numpy as np
 
-from common.driving import DRIVER_EXPERT, DRIVER_POLICY, Features, Verdict, validate_action
+from common.driving import DRIVER_EXPERT, DRIVER_POLICY, STEER, ActionError, Features, Verdict, validate_action
 from common.metrics import MetricsTracker, RolloutMetrics
 from services.actor.backtracker import Backtracker, Step
 from services.actor.noise import SteeringNoise
+from services.actor.steering_limit import SteeringLimit
 from services.actor.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
+
+BRAKE_ACTION = np.array([0.0, 1.0], dtype=np.float32)
+"""Straight ahead, braking: what a step does when the policy's action cannot be executed."""
 
 
 class Policy(Protocol):
@@ -115,6 +119,7 @@ class Actor:
         between_steps: Callable[[], None] | None = None,
         demonstration: SteeringNoise | None = None,
         silence_s: float = 0.4,
+        steering_limit: SteeringLimit | None = None,
     ):
         self.actor_id = actor_id
         self.vehicle = vehicle
@@ -131,7 +136,12 @@ class Actor:
         self.silence_s = silence_s
         """Real time only: with no verdict for this long the vehicle is stopped and the
         episode ends ("overseer_silent"); the next one starts once the overseer answers."""
+        self.steering_limit = steering_limit
+        """Holds the policy's steering to the rate the overseer's danger judgement assumes
+        (services/actor/steering_limit.py); None leaves it unheld."""
         self.metrics = MetricsTracker()
+        self.unusable_actions = 0
+        """Steps whose policy action no vehicle may take (non-finite, out of range): braked instead."""
         self.clock: RealTimeClock | None = None
         self.last_end_reason: str | None = None
 
@@ -144,6 +154,23 @@ class Actor:
                 log.error("%s: e-stopped; no more driving until a person resets it", self.actor_id)
                 break
         return self.metrics.result()
+
+    def _policy_action(self, ob) -> np.ndarray:
+        """The policy's action for this step, or braking if it is not one a vehicle may take: a policy's fault never ends the actor."""
+        try:
+            return validate_action(self.policy.act(ob.policy_input()))
+        except ActionError as e:
+            self.unusable_actions += 1
+            log.error("%s: the policy's action cannot be executed (%s); braking this step", self.actor_id, e)
+            return BRAKE_ACTION.copy()
+
+    def _held(self, policy_action: np.ndarray, previous_steer: float, features: Features) -> np.ndarray:
+        """The policy's action with its steering held to `steering_limit`, if there is one."""
+        if self.steering_limit is None:
+            return policy_action
+        held = policy_action.copy()
+        held[STEER] = self.steering_limit.apply(float(policy_action[STEER]), previous_steer, features)
+        return held
 
     def run_episode(self, max_seconds: float = float("inf")) -> float:
         """One episode (or its first `max_seconds`); returns the seconds driven.
@@ -159,12 +186,13 @@ class Actor:
             self.policy.reset()
         realtime = self.vehicle.realtime
         start_time, reason = features.sim_time, None
+        previous_steer = 0.0  # every episode starts with the wheels straight
         verdict: Verdict | None
         while True:
             if self.between_steps is not None:
                 self.between_steps()
             self.overseer.send(episode, features, demonstrate=self.demonstration is not None)
-            policy_action = validate_action(self.policy.act(ob.policy_input()))
+            policy_action = self._policy_action(ob)
             if not realtime or features.step == 0:
                 verdict = self.overseer.receive(episode, features.step)
                 if realtime:
@@ -182,8 +210,9 @@ class Actor:
                 if self.demonstration is not None:
                     expert_action, action = action, validate_action(self.demonstration.apply(action))
             else:
-                action, driver = policy_action, DRIVER_POLICY
+                action, driver = self._held(policy_action, previous_steer, features), DRIVER_POLICY
             applied = self.vehicle.send_action(action)
+            previous_steer = float(np.asarray(applied)[STEER])
             step = Step(
                 step=features.step,
                 frames=ob.frames,

@@ -8,13 +8,14 @@ that listens on TLS, valid for localhost, this host's name and the ``tls_names``
 Nothing that exists is replaced: a run keeps its passwords and CA across restarts.
 `write_bundle` copies out what another host needs to run some of the actors (their
 credentials, the mesh router's, an observer's for its launcher, the CA certificate, a
-dictionary and ACL of just those users), and nothing more: no CA key, no learner or
-overseer password. Certificates are made with `cryptography` in-process rather than by
+dictionary and ACL of just those users, and the run's weights public key, which
+`lfi credentials` makes with the run's signing key pair if the run has none yet), and
+nothing more: no CA key, no signing key, no learner or overseer password. Certificates are made with `cryptography` in-process rather than by
 running openssl, so that the same code runs wherever the learner does, openssl
 installed or not::
 
     secrets = make_secrets("r1", Path("runs/r1/secrets"), ["car-0", "car-1"], tls_names=["10.0.0.1"])
-    write_bundle(secrets, "host-b", ["host-b-0", "host-b-1"])   # runs/r1/secrets/bundles/host-b/
+    write_bundle(secrets, "host-b", ["host-b-0", "host-b-1"], public_key_path(Path("runs/r1")))   # runs/r1/secrets/bundles/host-b/
     lfi credentials --run r1 host-b-0 host-b-1 --bundle host-b --tls-name learner.lan
 """
 
@@ -70,10 +71,13 @@ def _write_router_files(s: Secrets, run: str) -> None:
     write_private(s.acl, json.dumps({"run": run, "access_control": block}, indent=1).encode())
 
 
-def write_bundle(s: Secrets, name: str, actors: list[str] | tuple[str, ...]) -> Path:
-    """``<secrets>/bundles/<name>/``: what a host running ``actors`` needs (its router and launcher included), as a secrets folder."""
+def write_bundle(s: Secrets, name: str, actors: list[str] | tuple[str, ...], weights_key: Path) -> Path:
+    """``<secrets>/bundles/<name>/``: what a host running ``actors`` needs (its router, launcher and the
+    run's weights public key ``weights_key`` included), as a secrets folder."""
     keys.validate_name(name, "bundle name")
     run = Credentials.load(s.credentials_file(acl.ROUTER)).run
+    if not weights_key.is_file():
+        raise CredentialsError(f"no weights public key at {weights_key}: the bundle's actors would refuse every weights message")
     out = Secrets(s.root / "bundles" / name)
     if out.root.exists():
         shutil.rmtree(out.root)
@@ -84,6 +88,7 @@ def write_bundle(s: Secrets, name: str, actors: list[str] | tuple[str, ...]) -> 
             raise CredentialsError(f"no user {user!r} in {s.root}: add it first (`lfi credentials --run {run} {user}`)")
         Credentials.load(s.credentials_file(user)).dump(out.credentials_file(user))
     write_private(out.ca_cert, s.ca_cert.read_bytes())
+    write_private(out.weights_key, weights_key.read_bytes())
     _write_router_files(out, run)
     return out.root
 
@@ -210,7 +215,7 @@ class CredentialsSettings:
     tls_name: list[str] = field(default_factory=list)
     """A name or address other hosts reach this host's router by, e.g. learner.lan or 10.0.0.1 (repeatable); the router certificate is remade to hold it."""
     bundle: str | None = None
-    """Also write <secrets>/bundles/<bundle>/: what a host running the actors named needs (copy it there with scp -rp)."""
+    """Also write <secrets>/bundles/<bundle>/: what a host running the actors named needs, the weights public key included (copy it there with scp -rp)."""
 
     def __post_init__(self):
         if self.run is not None:
@@ -221,21 +226,24 @@ def credentials_command(
     settings: CredentialsSettings,
     actors: Annotated[list[str] | None, typer.Argument(help="Actor ids to make users for (each its own), e.g. truck-1.", show_default=False)] = None,
 ) -> None:
-    """Make or complete a run's secrets: a user per role and per actor, the routers' dictionary and access-control list, the run's CA and router certificate.
+    """Make or complete a run's secrets (a user per role and per actor, the routers' dictionary and ACL, the CA and router certificate) and signing key pair.
 
     Run it on the learner's host before its router starts (a router reads its users when it starts: restart it after adding one).
     """
     if settings.run is None:
         typer.echo("error: name the run: --run NAME", err=True)
         raise typer.Exit(2)
-    root = Path(settings.runs_dir) / settings.run / SECRETS_NAME
+    from common.signing import SigningKeyError, ensure_key_pair
+
+    run_dir = Path(settings.runs_dir) / settings.run
     try:
-        s = make_secrets(settings.run, root, actors or [], tls_names=settings.tls_name)
-        bundle = write_bundle(s, settings.bundle, actors or []) if settings.bundle is not None else None
-    except (CredentialsError, keys.KeyNameError, ValueError) as e:
+        s = make_secrets(settings.run, run_dir / SECRETS_NAME, actors or [], tls_names=settings.tls_name)
+        _, public = ensure_key_pair(run_dir)  # the learner signs with it when it starts; the bundle carries its public half
+        bundle = write_bundle(s, settings.bundle, actors or [], public) if settings.bundle is not None else None
+    except (CredentialsError, SigningKeyError, keys.KeyNameError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
-    typer.echo(f"secrets of run {settings.run}: {s.root} (users: {', '.join(s.users())})")
+    typer.echo(f"secrets of run {settings.run}: {s.root} (users: {', '.join(s.users())}); weights public key: {public}")
     for actor in actors or []:
         typer.echo(f"  {actor}: {s.credentials_file(actor)}")
     if bundle is not None:

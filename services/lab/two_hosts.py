@@ -2,7 +2,8 @@
 
 Host A (namespace ``<prefix>a``, 10.77.0.1) runs a router, the learner and the overseer;
 host B (``<prefix>b``, 10.77.0.2) runs a router, meshed with A's over TLS with the bundle
-`lfi credentials` makes for it, and the actors. The link between them delays and drops
+`lfi credentials` makes for it, and the actors, which verify the learner's weights with
+the bundle's copy of the run's public key. The link between them delays and drops
 packets each way: a veth pair with ``tc netem`` where the kernel has it, else (``--link
 wire``, or ``auto`` on a kernel without sch_netem) a pair of tun devices joined by a
 thread of this process that holds each packet for the delay and drops the given share,
@@ -257,6 +258,8 @@ class Outcome:
 
 def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
     """The whole run (see the module docstring); `Unavailable` where this machine cannot make it."""
+    from common.credentials import Secrets
+    from common.signing import ensure_key_pair
     from services.lab.cluster import Cluster, lfi_command
     from services.lab.credentials import make_secrets, write_bundle
     from services.learner.dataset import SegmentStore
@@ -267,7 +270,8 @@ def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
         shutil.rmtree(work)
     run, actors = "twohosts", [f"host-b-{i}" for i in range(s.actors)]
     secrets = make_secrets(run, work / "a" / run / "secrets", actors, tls_names=[ADDR_A])
-    bundle = write_bundle(secrets, "host-b", actors)
+    _, public = ensure_key_pair(work / "a" / run)  # the learner's, found again when it starts
+    bundle = Secrets(write_bundle(secrets, "host-b", actors, public))
     hosts = make_hosts(s)
     start = time.monotonic()
     host = [Cluster(run, work / h / "logs", command=["ip", "netns", "exec", n, *lfi_command()], grace_s=10.0) for h, n in zip("ab", hosts.ns)]
@@ -278,13 +282,13 @@ def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
         budget = ["--scenario", "racetrack", "--iterations", str(s.iterations), "--minutes-per-iteration", minutes, "--bc-minutes", minutes]
         budget += ["--bc-steps", "4", "--train-steps", "3"]
         a.start("router", "router", "--secrets", str(secrets.root), "--listen", LOCAL, "--listen", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
-        b.start("router", "router", "--secrets", str(bundle), "--listen", LOCAL, "--connect", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
+        b.start("router", "router", "--secrets", str(bundle.root), "--listen", LOCAL, "--connect", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
         common = ("--run", run, "--connect", LOCAL)
         a.start("learner", "learner", *common, *login["learner"], "--min-actors", str(s.actors), "--runs-dir", str(work / "a"), *budget)
         a.start("overseer", "overseer", *common, *login["overseer"])
         for i, ident in enumerate(actors):
-            b.start(f"actor-{i}", "actor", *common, "--credentials", str(bundle / "users" / f"{ident}.json"), "--id", ident, "--seed", str(i),
-                    "--scenario", "racetrack", "--policy", "subgoal", "--runs-dir", str(work / "b"))  # fmt: skip
+            b.start(f"actor-{i}", "actor", *common, "--credentials", str(bundle.credentials_file(ident)), "--id", ident, "--seed", str(i),
+                    "--scenario", "racetrack", "--policy", "subgoal", "--runs-dir", str(work / "b"), "--weights-key", str(bundle.weights_key))  # fmt: skip
         _wait_for_learner(host, timeout_s)
         for i in range(s.actors):
             b.wait(f"actor-{i}", 60)

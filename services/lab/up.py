@@ -12,14 +12,17 @@ With ``--connect ENDPOINT`` it starts only actors, joined to that router (anothe
 host's learner runs the schedule; ``--run`` names its run). Their ids are
 ``<id-prefix>-<i>`` (default prefix: this host's name), refused if already on the bus,
 and their seeds derive from the ids, so hosts neither collide nor drive the same
-worlds. The bus is secured unless ``--insecure`` (which says so loudly): the run's
-secrets (``runs/<run>/secrets/``, `services.lab.credentials`) are made or completed
-before anything starts, the router enforces them, and each service logs in as its own
-user (``--credentials``); with ``--connect``, ``--secrets`` names the bundle the
-learner's host made for this one. Settings are `UpSettings`, each one option: the launcher's own and the
-learner's (the experiment and its schedule, services/learner/settings.py), which the
-learner is handed as ``runs/<run>/config.toml``; the overseer and the actors get the
-few they need as options, from the same values::
+worlds. Before anything starts, the run's weights signing key pair is made
+(``runs/<run>/signing/``, `common.signing`: the actors verify the learner's weights
+with its public key, ``--weights-key``) and, unless ``--insecure`` (which says so
+loudly), its secrets (``runs/<run>/secrets/``, `services.lab.credentials`): the router
+enforces them and each service logs in as its own user (``--credentials``). With
+``--connect``, ``--secrets`` names the bundle the learner's host made for this one
+(`lfi credentials --bundle`), which carries that public key too. Settings are
+`UpSettings`, each one option: the launcher's own and the learner's (the experiment
+and its schedule, services/learner/settings.py), which the learner is handed as
+``runs/<run>/config.toml``; the overseer and the actors get the few they need as
+options, from the same values::
 
     lfi up --actors 2 --scenario racetrack --iterations 2
     lfi up --connect tcp/127.0.0.1:7447 --run r1 --actors 2 --id-prefix host-b --secrets ~/lfi-r1
@@ -91,6 +94,9 @@ class UpSettings:
     """The run's secrets folder (default <runs-dir>/<run>/secrets, made if missing); with --connect, the bundle the learner's host made for this one."""
     insecure: bool = False
     """Run the bus with no authentication, access control or encryption (anyone who reaches the router can steer the run); says so loudly."""
+    weights_key: str | None = None
+    """The learner's public key the actors verify weights with (default <runs-dir>/<run>/signing/weights.pub, made here
+    for a local run; with --connect, the weights.pub of the --secrets bundle)."""
 
     def __post_init__(self):
         if self.actors < 1:
@@ -191,6 +197,17 @@ def config_path(s: UpSettings) -> Path:
     return s.run_dir / CONFIG_NAME
 
 
+def weights_key(s: UpSettings) -> Path:
+    """The public key the actors are handed (`common.signing`): given, the bundle's (--connect), or the run's own."""
+    from common.signing import public_key_path
+
+    if s.weights_key:
+        return Path(s.weights_key)
+    if s.connect is not None and s.secrets is not None:
+        return Secrets(Path(s.secrets)).weights_key
+    return public_key_path(s.run_dir)
+
+
 def plan(s: UpSettings) -> list[Planned]:
     """The services of a resolved `UpSettings`, in starting order (router first, when there is one).
 
@@ -216,6 +233,7 @@ def plan(s: UpSettings) -> list[Planned]:
         out.append(Planned(f"actor-{i}", (
             "actor", *run, *login(ident), "--id", ident, "--seed", str(actor_seed(s, i, ident)), "--backend", str(e.backend), *world,
             "--truck-scenario", str(e.truck_scenario), "--policy", str(e.policy), "--encoder", str(e.learner.model.encoder), "--runs-dir", e.runs_dir,
+            "--weights-key", str(weights_key(s)),
         ), ("actor", ident)))  # fmt: skip
     return out
 
@@ -303,11 +321,16 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
     planned = plan(s)
     prepare_security(s)
     if s.connect is None:
+        from common.signing import ensure_key_pair
+
         write_learner_config(s)
+        ensure_key_pair(s.run_dir)  # before any actor asks for the public key; the learner signs with it
         start(c, planned[0])
         planned = planned[1:]
     session = c.join(ZenohOptions(connect=[s.endpoint], credentials=s.credentials(MONITOR)), router=None if s.connect else "router")
     if s.connect is not None:
+        if not weights_key(s).is_file():
+            say(f"no learner public key at {weights_key(s)}: the actors refuse every weights message until it is there (copy it from the learner's host)")
         ours = {p.token for p in planned}
         taken = sorted(ident for role, ident in c.present() if (role, ident) in ours)
         if taken:

@@ -11,6 +11,7 @@ import zenoh
 from common import keys
 from common.bus import BusUnreachable, ZenohOptions, open_session, put_reliable
 from common.credentials import Credentials, CredentialsError, Secrets
+from common.signing import ensure_key_pair
 from services.lab.credentials import make_secrets, write_bundle
 from services.router import secure_config
 from zenoh_helpers import RouterThread, free_port, wait_until
@@ -110,8 +111,12 @@ def test_the_secrets_are_owner_only_and_a_bundle_holds_no_more_than_its_host_nee
     assert Credentials.load(again.credentials_file("car-0")) == Credentials.load(s.credentials_file("car-0"))
     assert set(again.users()) == {"learner", "overseer", "monitor", "estop", "router", "car-0", "truck-1"}
     assert "truck-1:" in again.dictionary.read_text()
-    bundle = Secrets(write_bundle(again, "host-b", ["truck-1"]))
+    with pytest.raises(CredentialsError, match="no weights public key"):
+        write_bundle(again, "host-b", ["truck-1"], tmp_path / "run" / "signing" / "weights.pub")
+    _, public = ensure_key_pair(tmp_path / "run")
+    bundle = Secrets(write_bundle(again, "host-b", ["truck-1"], public))
     assert set(bundle.users()) == {"router", "monitor", "truck-1"} and not bundle.ca_key.exists() and not bundle.router_key.exists()
+    assert bundle.weights_key.read_bytes() == public.read_bytes() and not list(bundle.root.rglob("weights.key"))
     assert [line.split(":")[0] for line in bundle.dictionary.read_text().splitlines()] == ["monitor", "router", "truck-1"]
     with pytest.raises(CredentialsError, match="run 'r1', not 'r2'"):
         make_secrets("r2", s.root)

@@ -44,7 +44,10 @@ def test_keys_follow_the_design_table():
     assert keys.overseer_command("r1", "car-0") == "lfi/r1/overseer/car-0/command"
     assert keys.learner_ingest("r1", "car-0") == "lfi/r1/learner/ingest/car-0"
     assert keys.learner_report("r1", "car-0") == "lfi/r1/learner/report/car-0"
-    assert zenoh.KeyExpr(keys.all_learner_ingest("r1")).includes(keys.learner_ingest("r1", "car-0"))
+    assert keys.parse_learner_key("r1", keys.learner_ingest("r1", "car-0"), "ingest") == "car-0"
+    assert keys.parse_learner_key("r1", keys.learner_report("r1", "car-7"), "report") == "car-7"
+    assert zenoh.KeyExpr(keys.all_learner_ingest("r1")).includes(keys.learner_ingest("r1", "car-7"))
+    assert zenoh.KeyExpr(keys.all_learner_reports("r1")).includes(keys.learner_report("r1", "car-7"))
     assert keys.learner_weights("r1") == "lfi/r1/learner/weights"
     assert keys.metrics("r1", "learner", "main") == "lfi/r1/learner/main/metrics"
     assert keys.alive("r1", "actor", "car-0") == "lfi/r1/alive/actor/car-0"
@@ -64,17 +67,19 @@ def test_wildcards_match_their_family_and_nothing_else():
     assert not metrics.intersects(keys.actor_state("r1", "car-0"))
 
 
-@pytest.mark.parametrize("name", ["", "a/b", "a*", "**", "$x", "a?b", "a#b", "a b", "tab\t", "nl\n", "@verbatim", "x" * 129, 7, None])
+@pytest.mark.parametrize("name", ["", ".", "..", "a/b", "a*", "**", "$x", "a?b", "a#b", "a b", "tab\t", "nl\n", "@verbatim", "x" * 129, 7, None])
 def test_unsafe_names_are_refused(name):
     with pytest.raises(keys.KeyNameError):
         keys.validate_name(name)
     with pytest.raises(keys.KeyNameError):
         keys.actor_state("r1", name)
     with pytest.raises(keys.KeyNameError):
+        keys.learner_ingest(name, "car-0")
+    with pytest.raises(keys.KeyNameError):
         keys.learner_ingest("r1", name)
 
 
-@pytest.mark.parametrize("name", ["car-0", "x" * 128, "racetrack-lbb_s0.2024-01-01T12:00", "e@mail", "über"])
+@pytest.mark.parametrize("name", ["car-0", "x" * 128, "racetrack-lbb_s0.2024-01-01T12:00", "e@mail", "über", "...", ".hidden", "a..b"])
 def test_safe_names_are_kept(name):
     assert keys.validate_name(name) == name
     zenoh.KeyExpr(keys.actor_state(name, name))  # Zenoh agrees the key is canonical

@@ -19,7 +19,7 @@ UP_SH_DEFAULTS = {
     "backend": "highway", "truck-scenario": "mixed", "scenario": "highway", "traffic": None, "delay": 0.5, "jitter": 0.0,
     "m": 5, "m-post": None, "batch-size": 64, "lr": 3e-4, "bc-steps": 400, "train-steps": 250, "augment-pad": 4, "threads": 2,
     "dropout": 0.5, "runs-dir": "runs", "negatives": "near", "policy-hz": 5.0, "loss-log-every": 25, "record-steps": True,
-    "device": "auto", "precision": "auto", "prefetch": 2, "encoder": "small",
+    "device": "auto", "precision": "auto", "prefetch": 2, "encoder": "small", "checkpoints-kept": 3,
 }  # fmt: skip
 ONE_PROCESS_ONLY = {"loss-log-every", "record-steps", "policy-hz"}
 """Options of lfi experiment that the learner on the bus has no use for (the actors' step rate is their own): file settings there."""
@@ -40,34 +40,17 @@ def defaults(cls) -> dict:
 def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     experiment, learner, up = defaults(ExperimentSettings), defaults(LearnerServiceSettings), defaults(UpSettings)
     assert {k: experiment[k] for k in UP_SH_DEFAULTS} == UP_SH_DEFAULTS
-    assert len(experiment) == 32 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
+    assert len(experiment) == 33 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
     shared = experiment.keys() - {"run"} - ONE_PROCESS_ONLY
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
     assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
-    assert learner.keys() - experiment.keys() == {
-        "schedule",
-        "min-actors",
-        "phase-timeout",
-        "publish-every",
-        "connect",
-        "listen",
-        "zenoh-mode",
-        "zenoh-config",
-        "credentials",
-    }
-    assert up.keys() - experiment.keys() == {
-        "actors",
-        "schedule",
-        "phase-timeout",
-        "publish-every",
-        "port",
-        "viewer",
-        "connect",
-        "id-prefix",
-        "secrets",
-        "insecure",
-    }
+    ingest = {"max-segment-steps", "quota-window-s", "quota-segments", "quota-mb"}
+    bus = {"connect", "listen", "zenoh-mode", "zenoh-config", "credentials"}
+    learner_own = {"schedule", "min-actors", "phase-timeout", "publish-every", "disk-full-wait"}
+    assert learner.keys() - experiment.keys() == learner_own | bus | ingest
+    launcher = {"actors", "port", "viewer", "connect", "id-prefix", "weights-key", "secrets", "insecure"}
+    assert up.keys() - experiment.keys() == {"schedule", "phase-timeout", "publish-every", "disk-full-wait"} | launcher | ingest
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 
@@ -143,6 +126,7 @@ def test_the_default_plan_is_a_whole_cluster_with_actors_car_0_and_car_1_seeded_
     assert all(flag(p.args, "--connect") == "tcp/127.0.0.1:7447" for p in services[1:])
     assert "--traffic" not in by_name["actor-0"].args  # the scenario's own, as ever
     assert flag(by_name["actor-0"].args, "--encoder") == "small"  # the learner's, so the weights fit
+    assert flag(by_name["actor-1"].args, "--weights-key") == "runs/r1/signing/weights.pub"  # the run's own, made before anything starts
 
 
 def test_the_learner_is_handed_its_settings_as_a_file_that_reads_back_equal(tmp_path):
@@ -178,6 +162,10 @@ def test_connect_starts_only_actors_whose_ids_and_seeds_differ_between_hosts():
     assert ids == ["host-a-0", "host-a-1", "host-a-2", "host-b-0", "host-b-1", "host-b-2"]
     assert len(set(seeds)) == 6 and all(5 <= x < 5 + SEED_SPREAD for x in seeds)
     assert all(flag(p.args, "--connect") == "tcp/10.0.0.1:7447" and flag(p.args, "--run") == "r1" for ps in plans for p in ps)
+    # the bundle made for this host carries the run's public key; --weights-key overrides it
+    bundled = dataclasses.replace(host("host-b"), secrets="/b/r1-secrets")
+    assert flag(plan(bundled)[0].args, "--weights-key") == "/b/r1-secrets/weights.pub"
+    assert flag(plan(dataclasses.replace(bundled, weights_key="/k.pub"))[0].args, "--weights-key") == "/k.pub"
     # without --id-prefix, this host's name: two hosts differ by name
     default = host()
     assert default.id_prefix.endswith("-car") and len(default.id_prefix) > len("-car")

@@ -7,6 +7,7 @@ import torch
 from common.models import ModelSettings
 from common.policy_kind import PolicyKind
 from factories import learner_segment, parameters
+from services.learner.checkpoints import CheckpointError
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner, LearnerSettings
 
@@ -113,3 +114,27 @@ def test_live_subgoal_distance_compares_the_prediction_of_k_steps_ago_with_the_g
     d.reset()
     d.observe(g_hats[0], goals[0])
     assert d.latest is None
+
+
+def test_a_round_grows_with_the_data_only_when_epochs_are_asked_for():
+    fixed = LearnerSettings(steps_per_iteration=250, batch_size=64)
+    assert [fixed.round_steps(n) for n in (0, 1_000, 100_000)] == [250, 250, 250]
+    grows = LearnerSettings(steps_per_iteration=250, batch_size=64, train_epochs=20)
+    # 20 passes over 640 frames are 200 batches of 64: the floor of 250 holds; over 1,000 frames, 312.5 -> 313
+    assert [grows.round_steps(n) for n in (640, 1_000, 6_400)] == [250, 313, 2_000]
+    with pytest.raises(ValueError, match="train_epochs"):
+        LearnerSettings(train_epochs=-1)
+
+
+def test_resuming_from_a_dangling_latest_is_an_error_not_a_fresh_start(tmp_path):
+    a, store_a = make(tmp_path, "branched", "a")
+    for _ in range(2):
+        a.publish()
+        a.save(tmp_path / "ckpt")
+    store_a.close()
+    (tmp_path / "ckpt" / "learner-v1.pt").unlink()
+    b, store_b = make(tmp_path, "branched", "b")
+    with pytest.raises(CheckpointError, match="points to learner-v1.pt, which does not exist"):
+        b.restore(tmp_path / "ckpt")
+    assert b.version == -1 and b.gradient_steps == 0  # nothing half-restored
+    store_b.close()

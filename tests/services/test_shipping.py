@@ -7,8 +7,11 @@ learner, a re-sent spool, garbage on the ingest key).
 """
 
 import collections
+import logging
+import os
 import shutil
 import threading
+import time
 
 import pytest
 import zenoh
@@ -17,7 +20,8 @@ import factories
 from common import keys
 from common.bus import open_session
 from common.codec import CodecError, encode_ack, encode_segment
-from factories import log_records, record_offsets
+from common.durable import DiskFull, seal
+from factories import fill_disk, log_records, record_offsets
 from services.actor.shipper import SPOOL_SUFFIX, SegmentShipper, ShipperSettings, SpoolError, spool_name
 from services.learner.dataset import HEADER, LOG_NAME, SegmentStore
 from services.learner.ingest import IngestServer
@@ -25,11 +29,11 @@ from zenoh_helpers import RouterThread, wait_until
 
 RUN = "ship-test"
 ACTOR = "car-0"
+"""Every segment here is this actor's: the learner takes on an actor's ingest key only that actor's segments."""
 FAST = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.2)
 
 
 def make_segment(i: int, **kw):
-    """Segment i of this module's one actor (a shipper sends one actor's segments, on its own ingest key)."""
     return factories.make_segment(i, actor=ACTOR, **kw)
 
 
@@ -97,7 +101,7 @@ def learner_session(router):
 def test_twenty_segments_are_stored_exactly_once_and_the_spool_empties(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(20)]
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segments:
                 assert shipper.ship(seg) == seg.segment_id
@@ -125,7 +129,7 @@ def test_a_segment_is_encoded_once_decoded_once_and_stored_as_sent(actor_session
     monkeypatch.setattr(codec, "_encode", lambda kind, obj: calls.update([f"encode {kind}"]) or encode(kind, obj))
     monkeypatch.setattr(codec, "_decode", lambda kind, data: calls.update([f"decode {kind}"]) or decode(kind, data))
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
             for seg in segments:
                 shipper.ship(seg)
@@ -138,7 +142,7 @@ def test_a_segment_is_encoded_once_decoded_once_and_stored_as_sent(actor_session
 
 def test_segments_wait_in_the_spool_until_a_learner_appears(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(6)]
-    with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", ShipperSettings(backoff_initial_s=0.05, backoff_max_s=5.0)) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", ShipperSettings(backoff_initial_s=0.05, backoff_max_s=5.0), actor_id=ACTOR) as shipper:
         for seg in segments:
             shipper.ship(seg)
         # No queryable: nothing can be acked, and nothing is even sent.
@@ -157,7 +161,7 @@ def test_segments_wait_in_the_spool_until_a_learner_appears(actor_session, learn
 def test_a_learner_restart_mid_stream_loses_and_duplicates_nothing(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(24)]
     dataset = tmp_path / "dataset"
-    with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", FAST, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, start=False, actor_id=ACTOR) as shipper:
         for seg in segments[:16]:
             shipper.ship(seg)
         learner = LearnerLoop(learner_session, dataset).start()
@@ -178,19 +182,20 @@ def test_a_learner_restart_mid_stream_loses_and_duplicates_nothing(actor_session
 def test_a_spool_sent_twice_is_stored_once_and_acked_twice(actor_session, learner_session, tmp_path):
     segments = [make_segment(i) for i in range(8)]
     first, second = tmp_path / "spool-a", tmp_path / "spool-b"
-    with SegmentShipper(actor_session, RUN, ACTOR, first, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, first, start=False, actor_id=ACTOR) as shipper:
         for seg in segments:
             shipper.ship(seg)
     # As if the learner stored these but its acks were lost: an actor with this copy re-sends them.
     shutil.copytree(first, second)
     with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
-        with SegmentShipper(actor_session, RUN, ACTOR, first, FAST) as a:
+        with SegmentShipper(actor_session, RUN, first, FAST, actor_id=ACTOR) as a:
             assert a.counters.resumed == 8
             assert a.wait_empty(timeout=10)
-        with SegmentShipper(actor_session, RUN, ACTOR, second, FAST) as b:
+        with SegmentShipper(actor_session, RUN, second, FAST, actor_id=ACTOR) as b:
             assert b.counters.resumed == 8
             assert b.wait_empty(timeout=10)
             assert b.counters.acked == 8
+        assert wait_until(lambda: len(learner.seen) == 16, timeout=5)  # on_segment runs just after the ack is sent
         ingest = learner.server.counters
         assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segments)
         assert sorted(learner.seen) == sorted([(s.segment_id, True) for s in segments] + [(s.segment_id, False) for s in segments])
@@ -205,7 +210,7 @@ def test_a_stalled_learner_makes_the_actor_retry_without_duplicates(actor_sessio
     server = IngestServer(learner_session, RUN)
     try:
         settings = ShipperSettings(timeout_s=0.2, backoff_initial_s=0.02, backoff_max_s=0.05)
-        with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", settings) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper:
             shipper.ship(seg)
             # The learner's loop is busy elsewhere: queries pile up and time out.
             assert wait_until(lambda: shipper.counters.retries >= 2, timeout=5)
@@ -243,7 +248,7 @@ def test_garbage_on_the_ingest_key_gets_error_replies_and_the_server_keeps_servi
         assert replies[0].err is not None
         assert learner.server.counters.rejected == len(payloads) + 1
         # Still serving: a valid segment from a shipper goes through.
-        with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", FAST) as shipper:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", FAST, actor_id=ACTOR) as shipper:
             shipper.ship(make_segment(1))
             assert shipper.wait_empty(timeout=5)
         counters = learner.server.counters
@@ -257,7 +262,10 @@ def test_error_replies_are_retried_and_logged_once(actor_session, learner_sessio
     queryable = learner_session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
     seg = make_segment(3)
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.01, backoff_max_s=0.02)
-    with caplog.at_level("WARNING", logger="services.actor.shipper"), SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", settings) as shipper:
+    with (
+        caplog.at_level("WARNING", logger="services.actor.shipper"),
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper,
+    ):
         shipper.ship(seg)
         refused = 0
         while refused < 5:  # a learner that refuses everything, then a bad ack, then a good one
@@ -285,7 +293,7 @@ def test_a_refused_segment_does_not_hold_up_the_others(actor_session, learner_se
     queryable = learner_session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
     poison, *others = [make_segment(i) for i in range(4)]
     settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.01, backoff_max_s=0.02)
-    with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", settings, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, start=False, actor_id=ACTOR) as shipper:
         for seg in [poison, *others]:
             shipper.ship(seg)
         shipper.start()
@@ -304,30 +312,117 @@ def test_a_refused_segment_does_not_hold_up_the_others(actor_session, learner_se
     assert spooled(tmp_path / "spool") == [tmp_path / "spool" / spool_name(poison.segment_id)]
 
 
+def flip_payload_byte(path, at: int = 100) -> None:
+    data = bytearray(path.read_bytes())
+    data[HEADER.size + at] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_a_damaged_spool_file_is_set_aside_and_never_sent(actor_session, learner_session, tmp_path, caplog):
+    spool, segs = tmp_path / "spool", [make_segment(i) for i in range(5)]
+    with SegmentShipper(actor_session, RUN, spool, FAST, start=False, actor_id=ACTOR) as shipper:
+        for seg in segs:
+            shipper.ship(seg)
+    flip_payload_byte(spool / spool_name(segs[1].segment_id))  # a flipped bit: still decodes, as good-looking data
+    (spool / spool_name(segs[2].segment_id)).write_bytes((spool / spool_name(segs[2].segment_id)).read_bytes()[:-7])
+    with caplog.at_level(logging.ERROR, logger="services.actor.shipper"), LearnerLoop(learner_session, tmp_path / "dataset") as learner:
+        with SegmentShipper(actor_session, RUN, spool, FAST, actor_id=ACTOR) as shipper:
+            assert shipper.counters.resumed == 3
+            for_later = make_segment(9)
+            shipper.ship(for_later)
+            flip_payload_byte(spool / spool_name(for_later.segment_id))  # damaged after the start, before its send
+            assert shipper.wait_empty(timeout=10)
+            counters = shipper.counters
+        assert learner.store.ids() == [segs[i].segment_id for i in (0, 3, 4)]
+    assert (counters.damaged, counters.acked) == (3, 3)  # (a retry or two while the learner is not yet matched is fine)
+    assert sorted(p.name for p in spool.glob("*.bad")) == sorted(spool_name(s.segment_id)[:-4] + ".bad" for s in (segs[1], segs[2], for_later))
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 3 and sum("checksum mismatch" in e for e in errors) == 2 and sum("payload bytes, the file holds" in e for e in errors) == 1
+
+
+def test_spool_files_from_before_checksums_are_still_sent(actor_session, learner_session, tmp_path, caplog):
+    spool, segs = tmp_path / "spool", [make_segment(i) for i in range(3)]
+    spool.mkdir()
+    for seg in segs:
+        (spool / spool_name(seg.segment_id)).write_bytes(encode_segment(seg))  # how spool files were written before
+    with caplog.at_level(logging.INFO, logger="services.actor.shipper"), LearnerLoop(learner_session, tmp_path / "dataset") as learner:
+        with SegmentShipper(actor_session, RUN, spool, FAST, actor_id=ACTOR) as shipper:
+            assert shipper.wait_empty(timeout=10)
+        assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segs)
+    assert "3 spool files" in caplog.text and "without a checksum" in caplog.text
+
+
+def big_segment(i: int):
+    return make_segment(i, n=5, hw=(60, 60))  # about 25 KB
+
+
+def test_a_learner_with_a_full_disk_makes_actors_wait_not_storm(actor_session, learner_session, small_disk, tmp_path, caplog):
+    """The learner's data set on a real 1 MiB file system, filled: a distinct reply, a slow and logged retry, nothing lost."""
+    ballast = fill_disk(small_disk, leave=100_000)
+    settings = ShipperSettings(timeout_s=2.0, backoff_initial_s=0.02, backoff_max_s=0.1, disk_full_wait_s=0.5)
+    segs = [big_segment(i) for i in range(10)]
+    with caplog.at_level(logging.INFO), LearnerLoop(learner_session, small_disk / "dataset") as learner:
+        with SegmentShipper(actor_session, RUN, tmp_path / "spool", settings, actor_id=ACTOR) as shipper:
+            assert wait_until(lambda: shipper._querier.matching_status.matching, timeout=5)
+            for seg in segs:
+                shipper.ship(seg)
+            assert wait_until(lambda: shipper.counters.disk_full >= 1, timeout=10)
+            before, stored = shipper.counters.sent, len(learner.store)
+            time.sleep(2.0)
+            tries = shipper.counters.sent - before
+            assert tries <= 2.0 / 0.5 + 1, f"{tries} tries in 2 s: a retry storm"  # the ordinary back-off would make 20
+            assert len(spooled(tmp_path / "spool")) == shipper.pending() == 10 - stored
+            ballast.unlink()
+            assert shipper.wait_empty(timeout=15)
+            counters = shipper.counters
+        assert sorted(learner.store.ids()) == sorted(s.segment_id for s in segs)
+    assert log_records(small_disk / "dataset") == 10 and spooled(tmp_path / "spool") == []
+    actor_errors = [r.getMessage() for r in caplog.records if r.name == "services.actor.shipper" and r.levelname == "ERROR"]
+    assert len(actor_errors) == 1 and "the learner's disk is full (disk full at" in actor_errors[0]
+    assert sum("disk full at" in r.getMessage() for r in caplog.records if r.name == "services.learner.dataset") == 1
+    assert counters.retries == counters.disk_full >= 1 and counters.acked == 10
+
+
+def test_the_actors_own_full_disk_says_where_and_spools_nothing_partial(actor_session, small_disk):
+    spool = small_disk / "spool"
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
+        ballast = fill_disk(small_disk, leave=60_000)
+        shipped = 0
+        with pytest.raises(DiskFull, match=f"^disk full at {spool} "):
+            for i in range(10):
+                shipper.ship(big_segment(i))
+                shipped += 1
+        assert 1 <= shipped <= 3 and shipper.pending() == shipped == len(spooled(spool))
+        assert not list(spool.glob(".*.tmp"))
+        ballast.unlink()
+        shipper.ship(big_segment(shipped))
+        assert shipper.pending() == shipped + 1
+
+
 # -- the spool alone (no learner) -------------------------------------------------------------
 
 
 def test_the_spool_is_durable_files_named_by_hash(actor_session, tmp_path):
     spool = tmp_path / "spool"
     segs = [make_segment(i) for i in range(3)]
-    with SegmentShipper(actor_session, RUN, ACTOR, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         for seg in segs:
             shipper.ship(seg)
         shipper.ship(segs[0])  # the same id again: one file, one pending entry
         assert shipper.pending() == 3
         assert shipper.counters.shipped == 4
     assert spooled(spool) == sorted(spool / spool_name(s.segment_id) for s in segs)
-    assert (spool / spool_name(segs[1].segment_id)).read_bytes() == encode_segment(segs[1])
+    assert (spool / spool_name(segs[1].segment_id)).read_bytes() == seal(encode_segment(segs[1]))  # one checksummed record
     assert not list(spool.glob(".*.tmp"))
 
 
 def test_start_up_clears_torn_writes_and_sets_bad_files_aside(actor_session, tmp_path):
     spool = tmp_path / "spool"
-    with SegmentShipper(actor_session, RUN, ACTOR, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         shipper.ship(make_segment(0))
     (spool / ".x.seg.1.2.tmp").write_bytes(b"half a segm")
     (spool / ("0" * 40 + SPOOL_SUFFIX)).write_bytes(b"not a segment")
-    with SegmentShipper(actor_session, RUN, ACTOR, spool, start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, spool, start=False, actor_id=ACTOR) as shipper:
         assert shipper.pending() == 1 and shipper.counters.resumed == 1
     assert not list(spool.glob("*.tmp")) and not list(spool.glob(".*.tmp"))
     assert [p.name for p in spool.glob("*.bad")] == ["0" * 40 + ".bad"]
@@ -336,7 +431,7 @@ def test_start_up_clears_torn_writes_and_sets_bad_files_aside(actor_session, tmp
 def test_invalid_segments_are_refused_before_spooling(actor_session, tmp_path):
     bad = make_segment(0)
     bad.speed = bad.speed[:-1]  # one step short: does not validate
-    with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False) as shipper:
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR) as shipper:
         with pytest.raises(CodecError):
             shipper.ship(bad)
         assert shipper.pending() == 0
@@ -344,9 +439,42 @@ def test_invalid_segments_are_refused_before_spooling(actor_session, tmp_path):
 
 
 def test_one_shipper_per_spool(actor_session, tmp_path):
-    with SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False), pytest.raises(SpoolError):
-        SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False)
-    SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False).close()  # released by close
+    with SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR), pytest.raises(SpoolError):
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR)
+    SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR).close()  # released by close
+
+
+def test_the_actor_command_ends_on_its_own_full_disk_with_the_place_not_a_vehicle_error(router, small_disk, monkeypatch, capsys):
+    """The whole chain through `lfi actor`'s drive(): ship() hits ENOSPC in the spool; the message names the disk, not the vehicle."""
+    import errno
+
+    import typer
+
+    from common.bus import BusSettings
+    from services.actor import cli, service
+    from services.actor.settings import ActorServiceSettings
+
+    spool = small_disk / "spool" / "car-0"
+
+    class FullDiskActor:  # stands in for the service: ship() inside the drive raises what the spool gives
+        def __init__(self, session, settings):
+            self.shipper = SegmentShipper(session, settings.run, spool, start=False, actor_id=settings.actor_id)
+
+        def run(self, stop):
+            try:
+                fill_disk(small_disk, leave=0)
+                self.shipper.ship(big_segment(0))
+            finally:
+                self.shipper.close()
+
+    monkeypatch.setattr(service, "ActorService", FullDiskActor)
+    settings = ActorServiceSettings(run=RUN, bus=BusSettings(connect=[router.endpoint]))
+    with pytest.raises(typer.Exit) as ended:
+        cli.drive(settings)  # sets up the actor's logging: to stderr
+    assert ended.value.exit_code == 1
+    errors = [line for line in capsys.readouterr().err.splitlines() if " ERROR " in line]
+    assert len(errors) == 1 and f"lfi.actor: disk full at {spool} ({os.strerror(errno.ENOSPC)}): the actor stops" in errors[0]
+    assert "cannot drive" not in errors[0]
 
 
 def test_a_segment_of_another_actor_on_this_actors_key_is_refused_and_not_stored(actor_session, learner_session, tmp_path):
@@ -356,10 +484,13 @@ def test_a_segment_of_another_actor_on_this_actors_key_is_refused_and_not_stored
         assert wait_until(lambda: querier.matching_status.matching, timeout=5)
         other = factories.make_segment(1, actor="car-1")
         replies = list(querier.get(payload=encode_segment(other)))
-        assert [r.err.payload.to_bytes().decode() for r in replies if r.err is not None] == ["refused: a segment of actor 'car-1' on the key of 'car-0'"]
-        assert learner.server.counters.rejected == 1 and learner.server.counters.stored == 0
+        assert [r.err.payload.to_bytes().decode() for r in replies if r.err is not None] == [
+            f"refused: from car-0: segment {other.segment_id!r} names actor 'car-1' but came on the key of 'car-0'"
+        ]
+        counters = learner.server.counters
+        assert (counters.rejected, counters.mismatched, counters.stored) == (1, 1, 0)
     with (
         pytest.raises(ValueError, match="shipper of 'car-0' given a segment of 'car-1'"),
-        SegmentShipper(actor_session, RUN, ACTOR, tmp_path / "spool", start=False) as shipper,
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR) as shipper,
     ):
         shipper.ship(other)
