@@ -135,7 +135,8 @@ def test_rollout_refuses_a_bad_choice_before_driving(monkeypatch, args, words):
 
 
 def test_the_scripted_drivers_offered_are_the_actors():
-    assert [d.value for d in ScriptedDriver] == list(SCRIPTED)
+    # and the clean expert, the rollout's own: it drives on the overseer's privileged features
+    assert [d.value for d in ScriptedDriver] == [*SCRIPTED, "expert"]
 
 
 def test_a_short_sweep_drives_once_per_delay():
