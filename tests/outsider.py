@@ -5,7 +5,9 @@ SPEC.json``, the spec naming the endpoint, the run, and the credentials files it
 none, a made-up user, then stolen ones of an actor, the monitor and the e-stop role). It
 prints one JSON object of counts. Each forged message is a valid one (a real message seen
 on the bus and altered with msgpack, or built from the wire format the README tables), so
-that only the bus's access control stands between it and the services. A witness session
+that only the bus's access control stands between it and the services; the weights alone
+carry the learner's signature, which an outsider cannot remake, so forged weights keep the
+real ones' signature (the actors' second line of defence, on an open bus too). A witness session
 with the monitor's rights subscribes to everything of the run: any forged put that a
 router let in would reach it, so ``delivered`` counts those; queries are counted by the
 replies they got and by what the learner stored (the test reads the data set).
@@ -60,8 +62,9 @@ def array(a: np.ndarray) -> dict:
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.astype(a.dtype.newbyteorder("<")).tobytes()}
 
 
-def forged_segment(actor_id: str, claimed: str | None = None, n: int = 5, stack: int = 4, side: int = 36) -> bytes:
-    """A valid segment message of ``claimed`` (default ``actor_id``) with a forged label on every step."""
+def forged_segment(actor_id: str, claimed: str | None = None, n: int = 5, stack: int = 4, side: int = 84) -> bytes:
+    """A valid segment message of ``claimed`` (default ``actor_id``) with a forged label on every step, of the
+    default data set's shape (4 frames of 84x84 per observation: the learner refuses any other)."""
     who = claimed or actor_id
     fields = {
         "steps": array(np.arange(n, dtype=np.int64)),
@@ -104,6 +107,16 @@ def altered(payload: bytes, **changes) -> bytes:
     msg = msgpack.unpackb(payload)
     msg.update(changes)
     return msgpack.packb(msg)
+
+
+SIGNED_MAGIC, SIGNATURE_BYTES = b"LFW1", 64
+"""The signed weights frame the README tables: magic, an Ed25519 signature, the message."""
+
+
+def altered_weights(signed: bytes, **changes) -> bytes:
+    """Real signed weights, the message altered and the learner's signature kept: an outsider holds no signing key."""
+    header = len(SIGNED_MAGIC) + SIGNATURE_BYTES
+    return signed[:header] + altered(signed[header:], **changes)
 
 
 class Witness:
@@ -188,7 +201,7 @@ class Attack:
             self.put(session, "schedule", self.key("learner", "schedule"), altered(schedule, phase="done", iteration=FORGED_EPISODE))
         real_weights = self.witness.seen(self.key("learner", "weights"))
         if weights and real_weights is not None:
-            self.put(session, "weights", self.key("learner", "weights"), altered(real_weights, version=FORGED_VERSION))
+            self.put(session, "weights", self.key("learner", "weights"), altered_weights(real_weights, version=FORGED_VERSION))
         self.put(
             session,
             "metrics",

@@ -8,7 +8,8 @@ reports for and as the other car, a second queryable on the learner's ingest and
 keys, and liveliness tokens that would hold the sync barrier. Each is counted, and so is
 what a witness with the monitor's rights saw delivered; the run must then end as it would
 have, with nothing forged in its data set or its metrics. The control: the same attack on
-an `--insecure` run, with no credentials at all, gets every kind through.
+an `--insecure` run, with no credentials at all, gets every kind through the bus (the
+forged weights too, which the actors then refuse: the signature is not the bus's).
 """
 
 import json
@@ -20,12 +21,31 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import pytest
+from torch import nn
 
 import outsider
-from common.codec import ScheduleMessage, decode_estop, decode_report, decode_schedule, decode_segment, decode_verdict, encode_schedule, encode_verdict
+from common import signing
+from common.codec import (
+    ScheduleMessage,
+    decode_estop,
+    decode_report,
+    decode_schedule,
+    decode_segment,
+    decode_verdict,
+    decode_weights,
+    encode_schedule,
+    encode_verdict,
+    encode_weights,
+)
 from common.credentials import Secrets
 from common.driving import Verdict
+from common.model_settings import ModelSettings
+from common.signing import SignatureError, WeightsSigner, WeightsVerifier
+from common.weights import to_named_tensors
+from services.learner.admission import DatasetSpec, check_sender
 from services.learner.dataset import SegmentStore
+from services.learner.settings import IngestSettings
 from zenoh_helpers import free_port
 
 ROOT = Path(__file__).parent.parent
@@ -37,6 +57,8 @@ def test_the_outsiders_forgeries_are_valid_messages():
     """Were the bus open, each forgery would be accepted by its receiver: the attack is a real one."""
     segment = decode_segment(outsider.forged_segment("car-0", "car-1"))
     assert segment.actor_id == "car-1" and np.allclose(segment.label[:, 0], outsider.FORGED_STEER)
+    DatasetSpec.of(ModelSettings(), IngestSettings()).check(segment)  # the shape of a default run's data set
+    check_sender(segment, "car-1")  # and, on its own key, its sender's
     assert decode_report(outsider.forged_report("car-1", 0, "drive")).metrics["distance_without_intervention"] == 199_998.0
     assert decode_estop(outsider.forged_estop("car-1")).actor_id == "car-1"
     real_schedule = encode_schedule(ScheduleMessage(0, "drive", 0, 1.0, "lbb", 3, 5, 5, 100))
@@ -44,6 +66,18 @@ def test_the_outsiders_forgeries_are_valid_messages():
     real = encode_verdict("car-1", Verdict(episode=3, step=40, takeover=False, danger=False, action=None))
     _, verdict = decode_verdict(outsider.altered(real, takeover=True, action=[outsider.FORGED_STEER, 0.0]))
     assert verdict.takeover and np.isclose(verdict.action[0], outsider.FORGED_STEER)
+
+
+def test_the_outsiders_weights_are_valid_but_for_the_signature_it_cannot_remake(tmp_path):
+    """Forged weights are a valid message in the real frame: only the learner's signature gives them away."""
+    signer = WeightsSigner.for_run(tmp_path, "out")
+    real = signer.sign(encode_weights(to_named_tensors(nn.Linear(2, 2), 3), "subgoal", "fp"))
+    forged = outsider.altered_weights(real, version=outsider.FORGED_VERSION)
+    assert decode_weights(forged[signing.HEADER_BYTES :]).version == outsider.FORGED_VERSION
+    verifier = WeightsVerifier.from_file(signing.public_key_path(tmp_path), "out")
+    assert decode_weights(bytes(verifier.verify(real))).version == 3
+    with pytest.raises(SignatureError, match="forged or altered"):
+        verifier.verify(forged)
 
 
 def start_up(tmp_path: Path, port: int, *extra: str) -> tuple[subprocess.Popen, list[str], threading.Event]:
