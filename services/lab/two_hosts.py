@@ -283,6 +283,7 @@ def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
         budget += ["--bc-steps", "4", "--train-steps", "3"]
         a.start("router", "router", "--secrets", str(secrets.root), "--listen", LOCAL, "--listen", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
         b.start("router", "router", "--secrets", str(bundle.root), "--listen", LOCAL, "--connect", f"tls/{ADDR_A}:{TLS_PORT}", stop_last=True)
+        _wait_for_routers(host, 60)
         common = ("--run", run, "--connect", LOCAL)
         a.start("learner", "learner", *common, *login["learner"], "--min-actors", str(s.actors), "--runs-dir", str(work / "a"), *budget)
         a.start("overseer", "overseer", *common, *login["overseer"])
@@ -302,6 +303,19 @@ def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
         for c in host:
             c.close()
         hosts.close()
+
+
+def _wait_for_routers(host: list, timeout_s: float) -> None:
+    """Until each host's router listens (this process cannot reach a namespace's loopback to ask it): a service
+    started before would find no router there and end; a router that dies first, or the timeout, is an error."""
+    deadline = time.monotonic() + timeout_s
+    while not all("listening on" in c.log("router") for c in host):
+        for c in host:
+            for name, _ in c.exited():
+                raise c.died(name)
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the routers did not listen within {timeout_s:.0f} s; see each host's router.log")
+        time.sleep(0.1)
 
 
 def _wait_for_learner(host: list, timeout_s: float) -> None:
