@@ -18,7 +18,7 @@ frames before they go in; nothing here is random.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -29,10 +29,10 @@ if TYPE_CHECKING:
     from common.models import BranchedPolicy, SubgoalPolicy
 
 
-def bottom_loss(steer_pred: torch.Tensor, brake_logit: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """L_Bottom(â, a) = BCE(brake) + (steer − ŝteer)², per sample [B]."""
+def bottom_loss(steer_pred: torch.Tensor, brake_logit: torch.Tensor, target: torch.Tensor, steer_weight: float = 1.0) -> torch.Tensor:
+    """L_Bottom(â, a) = BCE(brake) + w·(steer − ŝteer)², per sample [B] (the paper: w = 1)."""
     bce = F.binary_cross_entropy_with_logits(brake_logit, target[:, BRAKE], reduction="none")
-    return bce + (target[:, STEER] - steer_pred) ** 2
+    return bce + steer_weight * (target[:, STEER] - steer_pred) ** 2
 
 
 def triplet_distances(g_hat: torch.Tensor, g_pos: torch.Tensor, g_neg: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -56,15 +56,15 @@ def _floats(named: dict[str, torch.Tensor]) -> dict[str, float]:
     return dict(zip(named, values))
 
 
-def branched_loss(model: BranchedPolicy, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+def branched_loss(model: BranchedPolicy, batch: dict[str, torch.Tensor], steer_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Mean L_Bottom of the branched policy's action for each sample's command."""
     steer, brake_logit = model(batch["frames_t"], batch["speed_t"], batch["command_t"])
-    per_sample = bottom_loss(steer, brake_logit, batch["label_t"])
+    per_sample = bottom_loss(steer, brake_logit, batch["label_t"], steer_weight)
     total = per_sample.mean()
     return total, _floats({"loss": total, "bottom": total})
 
 
-def subgoal_loss(model: SubgoalPolicy, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+def subgoal_loss(model: SubgoalPolicy, batch: dict[str, torch.Tensor], steer_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
     """The paper's joint objective (Eq. 5), averaged over the batch.
 
     L_Bottom(π(s_t, ĝ_{t+k}), a_t) + L_Bottom(π(s_t, g_{t+k}), a_t) + L_Triplet, with
@@ -83,8 +83,8 @@ def subgoal_loss(model: SubgoalPolicy, batch: dict[str, torch.Tensor]) -> tuple[
     g_hat = model.top(s_t, batch["command_t"])
     g_tk, g_r = model.goal_encoder(torch.cat([s_tk, s_r])).split(n)
     label = batch["label_t"]
-    bottom_subgoal = bottom_loss(*model.act_from(s_t, g_hat), label).mean()
-    bottom_goal = bottom_loss(*model.act_from(s_t, g_tk), label).mean()
+    bottom_subgoal = bottom_loss(*model.act_from(s_t, g_hat), label, steer_weight).mean()
+    bottom_goal = bottom_loss(*model.act_from(s_t, g_tk), label, steer_weight).mean()
     d_plus, d_minus = triplet_distances(g_hat, g_tk, g_r)
     triplet = triplet_loss(d_plus, d_minus).mean()
     total = bottom_subgoal + bottom_goal + triplet
@@ -102,7 +102,7 @@ def subgoal_loss(model: SubgoalPolicy, batch: dict[str, torch.Tensor]) -> tuple[
 
 
 # Each loss takes the policy network its name builds (`common.models.POLICIES`).
-LOSSES: dict[str, Callable[[Any, dict[str, torch.Tensor]], tuple[torch.Tensor, dict[str, float]]]] = {
+LOSSES: dict[str, Callable[..., tuple[torch.Tensor, dict[str, float]]]] = {
     "branched": branched_loss,
     "subgoal": subgoal_loss,
 }

@@ -106,7 +106,7 @@ class Learner:
         batch = {name: t.to(self.device, non_blocking=True) for name, t in batch.items()}
         self.model.train()
         with autocast(self.device, self.dtype):
-            total, terms = LOSSES[self.settings.policy](self.model, batch)
+            total, terms = LOSSES[self.settings.policy](self.model, batch, steer_weight=self.settings.steer_weight)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()

@@ -90,6 +90,10 @@ class LearnerSettings:
     """When above 0, each later round trains this many passes over the labelled frames
     (batches of `batch_size`) if that is more than `train-steps`, so the training grows with
     the data set; 0 keeps the fixed `train-steps` whatever the data size."""
+    steer_weight: float = 1.0
+    """Weight of the steering term in L_Bottom = BCE(brake) + w·(steer − ŝteer)² (the paper's 1).
+    On the highway the expert's steering varies by ~0.03 (full lock²) while the brake's
+    cross-entropy starts at ~0.6, so at 1 the steering barely trains."""
     augment_pad: int = 4
     """Random-shift augmentation, pixels (0 turns it off)."""
     negatives: NegativeSampling = NegativeSampling.NEAR
@@ -121,6 +125,8 @@ class LearnerSettings:
             raise ValueError("bc_steps, steps_per_iteration (train steps), train_epochs, augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
+        if not self.steer_weight > 0:
+            raise ValueError(f"steer_weight must be positive, got {self.steer_weight}")
 
     def resolved(self) -> LearnerSettings:
         """The model settings follow the learner's policy choice."""

@@ -138,3 +138,15 @@ def test_resuming_from_a_dangling_latest_is_an_error_not_a_fresh_start(tmp_path)
         b.restore(tmp_path / "ckpt")
     assert b.version == -1 and b.gradient_steps == 0  # nothing half-restored
     store_b.close()
+
+
+def test_the_steering_weight_scales_only_the_steering_term():
+    from common.losses import bottom_loss
+
+    steer, brake_logit = torch.tensor([0.1, -0.2]), torch.tensor([0.0, 2.0])
+    target = torch.tensor([[0.3, 0.0], [-0.2, 1.0]])
+    plain, weighted = bottom_loss(steer, brake_logit, target), bottom_loss(steer, brake_logit, target, steer_weight=20.0)
+    # the first sample's squared steering error is 0.04: 20 times it adds 19 * 0.04; the second's is 0
+    assert (weighted - plain).tolist() == pytest.approx([19 * 0.04, 0.0], abs=1e-6)
+    with pytest.raises(ValueError, match="steer_weight"):
+        LearnerSettings(steer_weight=0.0)
