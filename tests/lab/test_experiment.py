@@ -85,6 +85,13 @@ def test_tiny_run_writes_results_and_is_reproducible(tmp_path):
     bc_curve, round_1 = read_losses(run_dir / "losses" / "v0.jsonl"), read_losses(run_dir / "losses" / "v1.jsonl")
     assert [x["step"] for x in bc_curve] == [4] and [x["step"] for x in round_1] == [3]  # every 25 steps, and the rest
     assert round_1[0]["loss"] == pytest.approx(a[1]["losses"]["loss"])  # the round's mean
+    # the fit of the last version to its own labels, read from copies (the run is not written)
+    from services.lab.action_fit import action_fit
+
+    before = sorted(p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file())
+    fit = action_fit(run_dir, batches=2, batch_size=8)
+    assert fit["version"] == 1 and 0.0 <= fit["brake_rate"] <= 1.0 and fit["steer_variance"] >= 0.0 and fit["steer_r2"] <= 1.0
+    assert sorted(p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()) == before
     # same seed, same everything (timings aside)
     assert stable(a) == stable(b)
     assert ids(run_dir) == ids(tmp_path / "b") and len(set(ids(run_dir))) == len(ids(run_dir))

@@ -213,3 +213,20 @@ def test_the_cost_section_sums_the_cells_timings(tmp_path):
     # 3 cells x 2 lines: 6 min of training, 3 of driving; the rates 900, 901, 1100, 1101, 1300, 1301
     assert "training 6 min, driving 3 min" in text
     assert "median 1100 (range 900–1301)" in text
+
+
+def test_the_action_fit_of_known_predictions():
+    import torch
+
+    from services.lab.action_fit import fit_terms
+
+    # labels: steer 0.2, -0.2, 0.2, -0.2 (variance 0.04), brake on one step in four
+    label = torch.tensor([[0.2, 1.0], [-0.2, 0.0], [0.2, 0.0], [-0.2, 0.0]])
+    perfect = fit_terms(label, label[:, 0].clone(), torch.tensor([5.0, -5.0, -5.0, -5.0]))
+    assert perfect["steer_r2"] == pytest.approx(1.0) and perfect["brake_accuracy"] == 1.0 and perfect["brake_rate"] == 0.25
+    assert perfect["brake_base_bce"] == pytest.approx(-(0.25 * math.log(0.25) + 0.75 * math.log(0.75)))
+    # steering straight ahead whatever the frame explains none of the variance; a constant logit at the
+    # base rate scores the base rate's cross-entropy
+    blind = fit_terms(label, torch.zeros(4), torch.full((4,), math.log(0.25 / 0.75)))
+    assert blind["steer_r2"] == pytest.approx(0.0, abs=1e-6) and blind["steer_mse"] == pytest.approx(0.04)
+    assert blind["brake_bce"] == pytest.approx(blind["brake_base_bce"], abs=1e-6)
