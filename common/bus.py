@@ -9,7 +9,8 @@ process still holding a callback subscriber hangs at interpreter exit, even afte
 uncaught exception).
 `declare_alive` / `watch_alive` are crash detection over liveliness tokens, and
 `put_reliable` is a put that is never silently dropped under load (the default
-congestion control drops). Service loops receive through FIFO channels so that Zenoh's
+congestion control drops); `put_safety` is the verdicts' and e-stops' put, which no slow
+subscriber can hold up. Service loops receive through FIFO channels so that Zenoh's
 threads only enqueue and the loop does the work::
 
     options = zenoh_options(connect=["tcp/127.0.0.1:7447"])
@@ -189,10 +190,29 @@ def put_reliable(session: zenoh.Session, key: str, payload: bytes, *, express: b
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=express, priority=priority)
 
 
-def put_latest(session: zenoh.Session, key: str, payload: bytes, *, express: bool = False) -> None:
+SAFETY_PRIORITY = zenoh.Priority.REAL_TIME
+"""The priority of verdicts and e-stops, and of nothing else: Zenoh queues each priority apart, so
+no bulk message (segments, weights, frames) and no blocking put shares their queue."""
+
+
+def put_safety(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """Put a safety message (a verdict, an e-stop): its own priority, sent at once, never waiting.
+
+    A subscriber that stops reading (a paused monitor) fills the router's queue towards it; a
+    blocking put would then wait, and with it every other receiver of the key. This put drops
+    instead, for the stalled receiver only. Losing one is covered where it matters: a lockstep
+    actor re-sends its state when no verdict comes, a real-time vehicle's watchdog brakes."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, priority=SAFETY_PRIORITY, express=True)
+
+
+STATE_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+"""The priority of the actors' states: above bulk data (segments, weights, frames), below the safety messages."""
+
+
+def put_latest(session: zenoh.Session, key: str, payload: bytes, *, express: bool = False, priority: zenoh.Priority | None = None) -> None:
     """Put that never waits: under congestion Zenoh drops it (telemetry where only the
-    newest matters - camera frames, a real-time vehicle's states)."""
-    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, express=express)
+    newest matters - camera frames, the actors' states, which a lockstep actor sends again)."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, express=express, priority=priority)
 
 
 # -- liveliness ---------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Process plumbing shared by the service commands: a stop event that SIGINT and SIGTERM set."""
+"""Process plumbing shared by the service commands: a stop event that SIGINT and SIGTERM set, and the
+exit status of a service that gave up (which a supervisor does not restart)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,10 @@ import signal
 import threading
 
 log = logging.getLogger(__name__)
+
+EXIT_GAVE_UP = 3
+"""A service that gave up waiting for the others (the learner's barrier, with no report phase after phase):
+restarting it would not help, so `lfi up` ends the run instead."""
 
 
 def stop_on_signals() -> threading.Event:

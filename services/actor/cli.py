@@ -49,8 +49,8 @@ def drive(settings: ActorServiceSettings) -> None:
 
 @settings_command(EstopSettings)
 def estop_command(settings: EstopSettings, actor_id: Annotated[str, typer.Argument(help="The actor (vehicle) to stop.")]):
-    """Emergency stop: the vehicle brakes and centres its steering at once and its actor ends.
-    A real truck stays braked (its watchdog latches) until its actor is restarted."""
+    """Emergency stop: the vehicle brakes and centres its steering at once and its actor ends; waits for the actor to say so.
+    A real truck stays braked (its watchdog latches) until its actor is restarted. Exit 1 if no acknowledgement came."""
     from common import keys
     from common.codec import EstopMessage, encode_estop
 
@@ -60,5 +60,50 @@ def estop_command(settings: EstopSettings, actor_id: Annotated[str, typer.Argume
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
     with bus.open_session(settings.bus.options()) as session:
-        bus.put_reliable(session, keys.actor_estop(settings.run, actor_id), payload, express=True)
-    typer.echo(f"e-stop sent to {actor_id} (run {settings.run})")
+        answer = send_estop(session, settings.run, actor_id, payload, settings.timeout_s)
+        if answer is None and not actor_on_bus(session, settings.run, actor_id):
+            typer.echo(f"error: no actor {actor_id} in run {settings.run} (no liveliness token, no acknowledgement): nothing was stopped", err=True)
+            raise typer.Exit(1)
+    if answer is None:
+        typer.echo(
+            f"error: e-stop sent to {actor_id} (run {settings.run}) but not acknowledged within {settings.timeout_s:.1f} s: it may still be moving", err=True
+        )
+        raise typer.Exit(1)
+    if answer:
+        typer.echo(f"error: {actor_id} refused the e-stop: {answer}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"e-stop acknowledged by {actor_id} (run {settings.run}): its vehicle has braked")
+
+
+def send_estop(session, run: str, actor_id: str, payload: bytes, timeout_s: float) -> str | None:
+    """Ask the actor to stop, again every 0.5 s until it answers: "" for an acknowledgement,
+    the actor's error text for a refusal, None if nothing came within ``timeout_s``."""
+    import time
+
+    import zenoh
+
+    from common import keys
+    from common.codec import CodecError, decode_ack
+
+    key, deadline = keys.actor_estop(run, actor_id), time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        # Its own priority and express, never blocking: a query no slow subscriber can hold up.
+        replies = session.get(
+            key, payload=payload, timeout=min(0.5, left), priority=bus.SAFETY_PRIORITY, express=True, congestion_control=zenoh.CongestionControl.DROP
+        )
+        for reply in replies:
+            if reply.err is not None:
+                return reply.err.payload.to_bytes().decode("utf-8", "replace") or "refused"
+            try:
+                decode_ack(reply.ok.payload.to_bytes())
+                return ""
+            except CodecError:
+                continue
+    return None
+
+
+def actor_on_bus(session, run: str, actor_id: str) -> bool:
+    """Whether the actor's liveliness token is on the bus."""
+    from common import keys
+
+    return any(reply.ok is not None for reply in session.liveliness().get(keys.alive(run, "actor", actor_id), timeout=1.0))

@@ -36,7 +36,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
-from common.bus import declare_alive, put_latest, put_reliable
+from common.bus import STATE_PRIORITY, AliveEvent, declare_alive, put_latest, put_reliable, watch_alive
 from common.codec import (
     CameraMessage,
     CodecError,
@@ -48,6 +48,7 @@ from common.codec import (
     decode_schedule,
     decode_verdict,
     decode_weights,
+    encode_ack,
     encode_camera,
     encode_report,
     encode_road,
@@ -64,7 +65,7 @@ from services.actor.backtracker import Backtracker
 from services.actor.noise import SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.progress import PhaseProgress
-from services.actor.settings import ActorServiceSettings
+from services.actor.settings import ActorServiceSettings, LinkSettings
 from services.actor.shipper import SegmentShipper
 
 log = logging.getLogger(__name__)
@@ -78,24 +79,41 @@ class Stopped(Exception):
     """The service was asked to stop while waiting."""
 
 
+class OverseerSilent(RuntimeError):
+    """Lockstep: no verdict came for a state, sent again and again, for `LinkSettings.verdict_timeout_s`."""
+
+
+RESEND_MAX_S = 4.0
+
+
 class BusOverseerLink:
     """The overseer at the other end of the bus; see the module docstring.
 
-    Verdicts are decoded on Zenoh's thread (they are small) so that `on_verdict` - a
-    real truck's watchdog - is fed the moment a valid one arrives, even while the
-    control loop is busy; the loop reads them from a queue."""
+    States go out without waiting (`common.bus.put_latest`, their own priority, express):
+    no slow subscriber can hold the actor up, and in lockstep a state or verdict that is
+    lost is made good by sending the state again (`LinkSettings.resend_s`, doubling); the
+    overseer answers a state it has judged with the same verdict. A vehicle with a
+    watchdog says its time in each state (``extra["watchdog_s"]``), and the overseer
+    sends it heartbeats. Verdicts are decoded on Zenoh's thread (they are small) so that
+    `on_verdict` - a real truck's watchdog - is fed the moment a valid one arrives, even
+    while the control loop is busy; the loop reads them from a queue."""
 
-    def __init__(self, session: zenoh.Session, run: str, actor_id: str, stop: threading.Event, wait_log_s: float = 2.0, realtime: bool = False):
-        self.session, self.actor_id, self.stop, self.wait_log_s, self.realtime = session, actor_id, stop, wait_log_s, realtime
+    def __init__(self, session: zenoh.Session, run: str, actor_id: str, stop: threading.Event, settings: LinkSettings | None = None, realtime: bool = False):
+        self.session, self.actor_id, self.stop, self.realtime = session, actor_id, stop, realtime
+        self.settings = settings or LinkSettings()
         self.state_key = keys.actor_state(run, actor_id)
         self.policy_version, self.driver = -1, 0
         self.extra: dict = {}
+        self.watchdog_s: float | None = None
+        """The vehicle's watchdog time, if it has one: said in every state, so the overseer sends heartbeats."""
         self.dropped = 0
+        self.resent = 0
         self.on_verdict = None
         """Called (on Zenoh's thread) as each valid verdict for this actor arrives (`Vehicle.heartbeat`)."""
         self.round_trips: list[float] = []
         """Seconds from each state's put to its verdict's arrival."""
         self._sent_at: dict[int, float] = {}
+        self._payload = b""
         self._newest: Verdict | None = None
         self._heard_at = time.monotonic()
         self._inbox: queue.Queue = queue.Queue()
@@ -117,14 +135,17 @@ class BusOverseerLink:
 
     def send(self, episode: int, features: Features, demonstrate: bool = False) -> None:
         extra = dict(self.extra, demonstrate=int(demonstrate))
-        payload = encode_state(self.actor_id, episode, features, extra, policy_version=self.policy_version, driver=self.driver)
+        if self.watchdog_s is not None:
+            extra["watchdog_s"] = float(self.watchdog_s)
+        self._payload = encode_state(self.actor_id, episode, features, extra, policy_version=self.policy_version, driver=self.driver)
         if len(self._sent_at) > 64:
             self._sent_at.clear()
         self._sent_at[features.step] = time.perf_counter()
-        if self.realtime:
-            put_latest(self.session, self.state_key, payload, express=True)  # the control loop never waits on the network
-        else:
-            put_reliable(self.session, self.state_key, payload, express=True)
+        self._put()
+
+    def _put(self) -> None:
+        # Never waits: the control loop (real time) and a lockstep step (which sends again) both go on.
+        put_latest(self.session, self.state_key, self._payload, express=True, priority=STATE_PRIORITY)
 
     def _next(self, timeout: float) -> Verdict | None:
         """The next valid verdict from the queue, or None if none came within `timeout`."""
@@ -143,24 +164,36 @@ class BusOverseerLink:
             return item
 
     def receive(self, episode: int, step: int) -> Verdict:
-        waited, said = 0.0, False
+        """The verdict for (episode, step); the state is sent again while it does not come (`LinkSettings`)."""
+        s = self.settings
+        start = time.monotonic()
+        resend_at, backoff, said = start + s.resend_s, s.resend_s, False
         while True:
             verdict = self._next(timeout=0.05)
-            if verdict is None:
-                if self.stop.is_set():
-                    raise Stopped
-                waited += 0.05
-                if waited >= self.wait_log_s and not said:
-                    log.warning("no verdict for episode %d step %d after %.0f s: is an overseer running? The car waits.", episode, step, waited)
-                    said = True
-                continue
-            self._newest = verdict
-            if (verdict.episode, verdict.step) == (episode, step):
-                if said:
-                    log.info("the overseer answers again")
-                self.driver = int(verdict.takeover)
-                return verdict
-            # a verdict for an earlier step (e.g. a second overseer, or a resend): not ours now
+            if verdict is not None:
+                self._newest = verdict
+                if (verdict.episode, verdict.step) == (episode, step):
+                    if said:
+                        log.info("the overseer answers again (episode %d step %d, after %.1f s)", episode, step, time.monotonic() - start)
+                    self.driver = int(verdict.takeover)
+                    return verdict
+                continue  # a verdict for an earlier step (a second overseer, a heartbeat, an answer to a resend): not ours now
+            if self.stop.is_set():
+                raise Stopped
+            now = time.monotonic()
+            if now - start >= s.verdict_wait_log_s and not said:
+                log.warning("no verdict for episode %d step %d after %.0f s: is an overseer running? The car waits.", episode, step, now - start)
+                said = True
+            if now - start >= s.verdict_timeout_s:
+                raise OverseerSilent(
+                    f"no verdict for episode {episode} step {step} in {s.verdict_timeout_s:.0f} s, its state sent {self.resent} times: no overseer answers"
+                )
+            if now >= resend_at:
+                self.resent += 1
+                log.warning("no verdict for episode %d step %d after %.1f s: sending its state again", episode, step, now - start)
+                self._put()
+                backoff = min(2 * backoff, RESEND_MAX_S)
+                resend_at = now + backoff
 
     def latest(self, episode: int) -> Verdict | None:
         """Real time: the newest verdict that has arrived for `episode` (the latest one wins)."""
@@ -302,7 +335,12 @@ class Telemetry:
 
 
 class ScheduleFollower:
-    """The learner's latest schedule: subscribed, and asked for at start."""
+    """The learner's latest schedule: subscribed, and asked for at start and while waiting.
+
+    Asking again while waiting makes good a schedule put while the bus was down (a router
+    restarted): an answer counts as an announcement only if it differs from the latest."""
+
+    ASK_EVERY_S = 5.0
 
     def __init__(self, session: zenoh.Session, run: str):
         self.session, self.key = session, keys.learner_schedule(run)
@@ -311,13 +349,15 @@ class ScheduleFollower:
         self._changed = threading.Condition()
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, asked: bool = False) -> None:
         try:
             schedule = decode_schedule(sample.payload.to_bytes())
         except CodecError as e:
             log.warning("dropped a schedule on %s: %s", self.key, e)
             return
         with self._changed:
+            if asked and schedule == self._latest:
+                return  # the one we know: not a new announcement
             self._latest = schedule
             self._heard += 1
             self._changed.notify_all()
@@ -332,22 +372,26 @@ class ScheduleFollower:
 
         Counting announcements, not contents, lets a restarted learner's identical
         re-announcement be noticed."""
-        asked, waited = 0.0, 0.0
+        asked, waited, said = 0.0, 0.0, 0.0
         while not stop.is_set():
             with self._changed:
                 if self._heard > heard and self._latest is not None:
                     return self._heard, self._latest
                 self._changed.wait(0.1)
             waited += 0.1
-            if self._latest is None and waited - asked >= 1.0:  # nothing heard yet: ask the learner
-                for reply in self.session.get(self.key, timeout=1.0):
-                    if reply.ok is not None:
-                        self._on_sample(reply.ok)
+            # Nothing heard yet: ask each second; else now and then, for a put lost while the bus was down.
+            if waited - asked >= (1.0 if self._latest is None else self.ASK_EVERY_S):
+                self.ask()
                 asked = waited
-                if waited >= 5.0:
-                    log.info("waiting for the learner's schedule on %s", self.key)
-                    waited, asked = 0.0, 0.0
+            if self._latest is None and waited - said >= 5.0:
+                log.info("waiting for the learner's schedule on %s", self.key)
+                said = waited
         raise Stopped
+
+    def ask(self) -> None:
+        for reply in self.session.get(self.key, timeout=1.0):
+            if reply.ok is not None:
+                self._on_sample(reply.ok, asked=True)
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -369,7 +413,7 @@ class ActorService:
         spool = Path(s.spool_dir) if s.spool_dir else Path(s.runs_dir) / s.run / "spool" / s.actor_id
         self._token = declare_alive(session, s.run, "actor", s.actor_id)
         self.stop = threading.Event()
-        self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.verdict_wait_log_s, realtime=self.info.realtime)
+        self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.link, realtime=self.info.realtime)
         self.weights = WeightSubscriber(session, s.run, s.policy)
         self.schedule = ScheduleFollower(session, s.run)
         self.shipper = SegmentShipper(session, s.run, spool)
@@ -378,7 +422,11 @@ class ActorService:
         self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
         self.vehicle = None
         """The vehicle being driven now (None between phases)."""
-        self._estop_sub = session.declare_subscriber(keys.actor_estop(s.run, s.actor_id), self._on_estop)
+        estop_key = keys.actor_estop(s.run, s.actor_id)
+        self._estop_sub = session.declare_subscriber(estop_key, self._on_estop)
+        self._estop_q = session.declare_queryable(estop_key, self._on_estop_query)
+        self._overseers: set[str] = set()
+        self._alive = watch_alive(session, s.run, self._on_alive)
         clock = "real time" if self.info.realtime else "lockstep"
         log.info("actor %s drives %s (%s, %d commands, seed %d), spool %s", s.actor_id, s.vehicle.backend, clock, len(self.info.commands), s.seed, spool)
 
@@ -443,6 +491,7 @@ class ActorService:
         vehicle.connect()
         self.vehicle = vehicle
         self.link.on_verdict, self.weights.on_refused = vehicle.heartbeat, vehicle.fault
+        self.link.watchdog_s = vehicle.watchdog_s
         policy = ZeroPolicy() if demonstrating else self.policy
         self.policy.track_subgoals(schedule.k)
         self.link.extra = {}
@@ -509,22 +558,52 @@ class ActorService:
         raise Stopped
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
+        """An e-stop put on our key (no one to acknowledge it to): stop, as `_estop` says."""
+        self._estop(sample.payload.to_bytes(), str(sample.key_expr))
+
+    def _on_estop_query(self, query: zenoh.Query) -> None:
+        """`lfi estop`: stop, then acknowledge, so the operator knows the vehicle has braked."""
+        with query:
+            payload = query.payload
+            reason = self._estop(b"" if payload is None else payload.to_bytes(), str(query.key_expr))
+            if reason is None:
+                query.reply_err(b"malformed e-stop")
+            else:
+                query.reply(query.key_expr, encode_ack(f"estop/{self.settings.actor_id}", stored=True, duplicate=False))
+
+    def _estop(self, payload: bytes, key: str) -> str | None:
         """On Zenoh's thread, at once: brake (and latch, on a vehicle that can), then stop the actor.
-        The vehicle stays stopped; restart the actor to drive again."""
+        The vehicle stays stopped; restart the actor to drive again. The reason, or None for a malformed e-stop."""
         try:
-            msg = decode_estop(sample.payload.to_bytes())
+            msg = decode_estop(payload)
             if msg.actor_id != self.settings.actor_id:
                 raise CodecError(f"an e-stop for {msg.actor_id!r} on the key of {self.settings.actor_id!r}")
         except CodecError as e:
-            log.error("dropped a malformed e-stop on %s: %s", sample.key_expr, e)
-            return
+            log.error("dropped a malformed e-stop on %s: %s", key, e)
+            return None
         vehicle = self.vehicle
         if vehicle is not None:
             vehicle.estop(msg.reason)  # the truck latches its watchdog: braked until a person resets it
         log.error("E-STOP (%s): the vehicle is stopped and the actor ends; restart it to drive again", msg.reason)
         self.stop.set()
+        return msg.reason
+
+    def _on_alive(self, event: AliveEvent) -> None:
+        """On Zenoh's thread: when the last overseer's token goes, a vehicle with a watchdog brakes at once
+        (a dead overseer is known within milliseconds on its host; the watchdog would take its whole time)."""
+        if event.role != "overseer":
+            return
+        if event.alive:
+            self._overseers.add(event.ident)
+            return
+        self._overseers.discard(event.ident)
+        vehicle = self.vehicle
+        if not self._overseers and vehicle is not None:
+            vehicle.fault(f"overseer {event.ident} is gone and no other is on the bus")
 
     def close(self) -> None:
+        self._alive.close()
+        self._estop_q.undeclare()
         self._estop_sub.undeclare()
         for part in (self.shipper, self.link, self.weights, self.schedule, self.telemetry):
             part.close()

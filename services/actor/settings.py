@@ -21,6 +21,22 @@ from services.actor.backends import BackendSettings
 
 
 @dataclass
+class LinkSettings:
+    """How the actor waits for its verdicts."""
+
+    verdict_wait_log_s: float = 2.0
+    """Say that the car is waiting for an overseer after this long without a verdict, s."""
+    resend_s: float = 0.5
+    """Lockstep: send a state again when its verdict has not come for this long, s (the wait doubles, up to 4 s)."""
+    verdict_timeout_s: float = 120.0
+    """Lockstep: with no verdict for one state for this long, resends and all, the actor ends with an error, s."""
+
+    def __post_init__(self):
+        if not (0 < self.resend_s <= self.verdict_timeout_s and self.verdict_wait_log_s > 0):
+            raise ValueError(f"verdict waits need 0 < resend_s <= verdict_timeout_s and verdict_wait_log_s > 0: {self}")
+
+
+@dataclass
 class ActorServiceSettings:
     """One actor process."""
 
@@ -41,8 +57,8 @@ class ActorServiceSettings:
     """Where <runs-dir>/<run>/spool/<id> (its unacknowledged segments) lives."""
     spool_dir: str | None = field(default=None, metadata=HIDDEN)
     """Where unacknowledged segments wait (default <runs-dir>/<run>/spool/<id>)."""
-    verdict_wait_log_s: float = 2.0
-    """Say that the car is waiting for an overseer after this long without a verdict, s."""
+    link: LinkSettings = field(default_factory=LinkSettings)
+    """How it waits for verdicts: when it says so, when it sends a state again, when it gives up."""
     camera_every_s: float = 0.5
     """Send the monitor a camera frame this often (driving time, s); 0 sends none."""
     silence_s: float = 0.4
@@ -59,5 +75,11 @@ class EstopSettings:
     """Run name: the key space lfi/<run>."""
     reason: str = "operator"
     """Why: it goes to the actor's log."""
+    timeout_s: float = field(default=2.0, metadata=flag("timeout"))
+    """How long to wait for the actor's acknowledgement (that it has braked), s."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the stop reaches the bus."""
+
+    def __post_init__(self):
+        if not self.timeout_s > 0:
+            raise ValueError(f"--timeout must be > 0, got {self.timeout_s}")

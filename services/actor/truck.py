@@ -139,6 +139,7 @@ class TruckVehicle(Vehicle):
         self.settings = settings
         self.control_hz, self.frame_size, self.frame_stack = settings.control_hz, settings.frame_size, settings.frame_stack
         self.watchdog = Watchdog(settings.watchdog_s, self._brake_for)
+        self.watchdog_s = settings.watchdog_s
         """Fed by `heartbeat()` (the overseer link); tripped by `fault()`, latched by `estop()`."""
         self._fuser = FrameFuser(settings.frame_size, settings.frame_stack)
         m = settings.motion

@@ -62,6 +62,8 @@ class Vehicle(ABC):
     """Names of the commands c_t this vehicle takes, in index order."""
     realtime: bool = False
     """True if the world moves on by itself between calls (hardware, or a paced simulator)."""
+    watchdog_s: float | None = None
+    """A vehicle with a watchdog: it brakes after this long without a `heartbeat` (the overseer heartbeats it)."""
     control_hz: float = 5.0
     """Control steps per second."""
     frame_stack: int = 4

@@ -3,6 +3,7 @@ options are `LearnerServiceSettings`' (services/learner/settings.py)."""
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated
 
 import typer
@@ -19,11 +20,11 @@ def learner_command(
     """Ingest segments exactly once, run the iteration schedule, train, and publish weights."""
     from common import bus
     from common.logs import setup_logging
-    from common.process import stop_on_signals
+    from common.process import EXIT_GAVE_UP, stop_on_signals
 
     setup_logging("learner", "main")
     from services.learner.run import format_summary
-    from services.learner.service import LearnerService
+    from services.learner.service import BarrierTimeout, LearnerService
 
     stop = stop_on_signals()
     with bus.open_session(settings.bus.options()) as session:
@@ -33,7 +34,11 @@ def learner_command(
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from e
         service.stop = stop
-        lines = service.run()
+        try:
+            lines = service.run()
+        except BarrierTimeout as e:
+            logging.getLogger("lfi.learner").error("%s", e)
+            raise typer.Exit(EXIT_GAVE_UP) from e
     typer.echo(format_summary(lines))
 
 

@@ -74,6 +74,10 @@ class Stopped(Exception):
     """The service was asked to stop."""
 
 
+class BarrierTimeout(RuntimeError):
+    """A sync phase timed out `phase_attempts` times in a row without a single report."""
+
+
 class LearnerService:
     def __init__(self, session: zenoh.Session, settings: LearnerServiceSettings, resume: bool = False):
         """`resume`: continue the run found in runs/<run> instead of refusing to overwrite it."""
@@ -248,11 +252,17 @@ class LearnerService:
         return lines
 
     def phase(self, iteration: int, phase: str, version: int, minutes: float, collect: str) -> list[ReportMessage]:
-        """Schedule a phase and wait for every live actor's report of it (the sync barrier)."""
+        """Schedule a phase and wait for every live actor's report of it (the sync barrier).
+
+        An actor that dies is dropped at once, one that has not reported after the phase
+        timeout at the timeout. With no report at all by then, the phase is announced again
+        (an actor may have missed it while the bus was down) and the timeout runs again;
+        after `LearnerServiceSettings.phase_attempts` such timeouts, `BarrierTimeout`."""
         self.publish_schedule(iteration, phase, version, minutes, collect)
         expected = set(self.actors)
         got: dict[str, ReportMessage] = {}
-        deadline = time.monotonic() + self.settings.phase_timeout_s
+        timeout_s = self.settings.phase_timeout_s
+        deadline, attempt = time.monotonic() + timeout_s, 1
         said = time.monotonic()
         while True:
             self.pump(timeout=0.05)
@@ -271,11 +281,30 @@ class LearnerService:
                 return list(got.values())
             if time.monotonic() > deadline and got:
                 for late in expected - got.keys():
-                    log.warning("dropping actor %s from iteration %d (%s): no report after %.0f s", late, iteration, phase, self.settings.phase_timeout_s)
+                    log.warning("dropping actor %s from iteration %d (%s): no report after %.0f s", late, iteration, phase, timeout_s)
                 return list(got.values())
+            if time.monotonic() > deadline:
+                attempt = self._no_report(iteration, phase, attempt)
+                self.publish_schedule(iteration, phase, version, minutes, collect)
+                deadline = time.monotonic() + timeout_s
             if not expected and time.monotonic() - said > 5.0:
                 log.warning("iteration %d (%s): no actor alive; waiting for one", iteration, phase)
                 said = time.monotonic()
+
+    def _no_report(self, iteration: int, phase: str, attempt: int) -> int:
+        """The phase timed out with no report at all: say so; the next attempt's number, or `BarrierTimeout` after the last."""
+        s = self.settings
+        alive = ", ".join(sorted(self.actors)) or "none"
+        if attempt >= s.phase_attempts:
+            raise BarrierTimeout(
+                f"iteration {iteration} ({phase}): no actor reported in {attempt} x {s.phase_timeout_s:.0f} s (actors alive: {alive}); "
+                f"giving up at version {self.learner.version} (lfi learner --resume continues from its checkpoint)"
+            )
+        log.error(
+            "iteration %d (%s): no report from any actor in %.0f s (actors alive: %s); announcing the phase again (attempt %d of %d)",
+            iteration, phase, s.phase_timeout_s, alive, attempt + 1, s.phase_attempts,
+        )  # fmt: skip
+        return attempt + 1
 
     def train(self, steps: int) -> None:
         log.info("training %d steps on %d frames for version %d", steps, store_frames(self.learner), self.learner.version + 1)

@@ -222,7 +222,9 @@ class LearnerServiceSettings:
     min_actors: int = 1
     """Actors that must be alive before the first phase starts."""
     phase_timeout_s: float = field(default=900.0, metadata=flag("phase-timeout"))
-    """Drop an actor from a phase when it has not reported this long after the phase began, s."""
+    """Drop an actor from a phase when it has not reported this long after the phase began, s; with no report at all, announce the phase again."""
+    phase_attempts: int = 3
+    """Phase timeouts in a row with no report at all before the learner gives up (exit status 3; --resume continues)."""
     publish_every: int = 200
     """async: gradient steps between published versions."""
     bus: BusSettings = field(default_factory=BusSettings)
@@ -231,8 +233,8 @@ class LearnerServiceSettings:
     def __post_init__(self):
         if self.experiment.run is not None:
             keys.validate_name(self.experiment.run, "run")  # the bus's key space lfi/<run>
-        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0:
-            raise ValueError("min_actors must be >= 0, publish_every >= 1 and phase_timeout_s positive")
+        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or self.phase_attempts < 1:
+            raise ValueError("min_actors must be >= 0, publish_every >= 1, phase_timeout_s positive and phase_attempts >= 1")
 
     def rebase(self, base: LearnerServiceSettings | None = None) -> LearnerServiceSettings:
         """The defaults for the experiment's backend (its overseer profile, as `ExperimentSettings.rebase`)."""

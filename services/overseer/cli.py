@@ -50,7 +50,15 @@ def run_simulated(settings: OverseerServiceSettings) -> None:
 
     stop = stop_on_signals()
     with bus.open_session(settings.bus.options()) as session:
-        OverseerService(session, settings.run, settings.simulated, settings.ident, skip=frozenset(settings.skip_actor)).run(stop)
+        OverseerService(
+            session,
+            settings.run,
+            settings.simulated,
+            settings.ident,
+            skip=frozenset(settings.skip_actor),
+            roster=settings.roster,
+            heartbeat_s=settings.heartbeat_s,
+        ).run(stop)
 
 
 def run_human(settings: OverseerServiceSettings) -> None:
@@ -76,7 +84,9 @@ def run_human(settings: OverseerServiceSettings) -> None:
     try:
         with bus.open_session(settings.bus.options()) as session:
             overseer = HumanOverseer(device, actor=person.actor, pace=person.pace)
-            OverseerService(session, settings.run, overseer_id=settings.ident, overseer=overseer).run(stop)
+            OverseerService(session, settings.run, overseer_id=settings.ident, overseer=overseer, roster=settings.roster, heartbeat_s=settings.heartbeat_s).run(
+                stop
+            )
     except DeviceError as e:  # unplugged or window closed: nobody can take over, so stop
         log.error("%s", e)
         raise typer.Exit(1) from e

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from common import keys
 from common.bus import BusSettings
 from common.oversight import OverseerProfile, OverseerSettings, overseer_profile
+from common.roster import RosterSettings
 from common.settings import flag, only, panel
 from services.overseer.devices import GamepadMapping, parse_device
 
@@ -67,12 +68,20 @@ class OverseerServiceSettings:
     """A person oversees: hold the deadman to take over, release to hand back."""
     person: HumanSettings = field(default_factory=HumanSettings, metadata=panel(HUMAN))
     """The person's device and the actor they watch."""
+    roster: RosterSettings = field(default_factory=RosterSettings, metadata=only("max_actors"))
+    """How many actors it keeps state for, and for how long one that shows no liveliness token."""
+    heartbeat_s: float = 0.05
+    """A vehicle with a watchdog (the truck) hears its newest verdict again this often while its states keep coming, s."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How this overseer joins the bus."""
 
     def rebase(self) -> OverseerServiceSettings:
         """The defaults for this profile: its simulated overseer."""
         return OverseerServiceSettings(profile=self.profile, simulated=overseer_profile(self.profile))
+
+    def __post_init__(self):
+        if not self.heartbeat_s > 0:
+            raise ValueError(f"heartbeat_s must be > 0, got {self.heartbeat_s}")
 
     @property
     def ident(self) -> str:

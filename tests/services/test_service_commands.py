@@ -9,15 +9,14 @@ import tomllib
 from pathlib import Path
 
 import pytest
-import zenoh
 
 import services.actor.cli
 import services.monitor.cli
 import services.router
 from cli_helpers import assert_help_documents, capture, invoke
 from common import keys
-from common.bus import open_session
-from common.codec import decode_estop
+from common.bus import declare_alive, open_session
+from common.codec import decode_estop, encode_ack
 from common.model_settings import Encoder
 from common.policy_kind import PolicyKind
 from services.actor.settings import ActorServiceSettings, EstopSettings
@@ -81,32 +80,48 @@ def test_actor_refuses_a_bad_choice_before_anything(tmp_path: Path, monkeypatch,
     assert got == [] and not (tmp_path / "runs").exists()
 
 
-def test_estop_from_a_file_and_a_flag_reaches_the_actor(tmp_path: Path):
+def test_estop_from_a_file_and_a_flag_reaches_the_actor_and_waits_for_its_acknowledgement(tmp_path: Path):
     assert_help_documents(["estop", "--help"], EstopSettings)
     config = tmp_path / "estop.toml"
     config.write_text(f'run = "r9"\nreason = "drill"\n[bus]\nconnect = ["tcp/127.0.0.1:{free_port()}"]\n')
     key = keys.actor_estop("r9", "car-3")
+    asked = []
+
+    def on_query(query):  # the actor's side: brake, then acknowledge
+        with query:
+            asked.append(query.payload.to_bytes())
+            query.reply(query.key_expr, encode_ack("estop/car-3", stored=True, duplicate=False))
+
     with RouterThread() as router, open_session(router.client_options()) as session, open_session(router.client_options()) as probe:
-        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
-        # Once a probe from another session arrives, the router routes this key to the subscriber.
-        assert wait_until(lambda: (probe.put(key, b"probe"), sub.try_recv())[1] is not None, timeout=5)
+        queryable = session.declare_queryable(key, on_query)
+        # Once a probe from another session is answered, the router routes this key to the queryable.
+        assert wait_until(lambda: any(r.ok is not None for r in probe.get(key, payload=b"probe", timeout=0.5)), timeout=5)
+        asked.clear()
+        start = time.monotonic()
         result = invoke(["estop", "car-3", "--config", str(config), "--connect", router.endpoint])
-        assert result.exit_code == 0, result.output
-        assert result.output.strip() == "e-stop sent to car-3 (run r9)"
-        payload = next_payload(sub, besides=b"probe")
-    message = decode_estop(payload)
+        took = time.monotonic() - start
+        queryable.undeclare()
+    assert result.exit_code == 0, result.output
+    assert result.output.strip() == "e-stop acknowledged by car-3 (run r9): its vehicle has braked"
+    assert len(asked) == 1 and took < 2.0  # one query, answered at once: no waiting out the timeout
+    message = decode_estop(asked[0])
     assert (message.actor_id, message.reason) == ("car-3", "drill")
 
 
-def next_payload(sub, besides: bytes, timeout: float = 5.0) -> bytes:
-    """The first payload the subscriber receives that is not `besides` (probes still in flight)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sample = sub.try_recv()
-        if sample is not None and sample.payload.to_bytes() != besides:
-            return sample.payload.to_bytes()
-        time.sleep(0.005)
-    raise AssertionError(f"nothing but {besides!r} within {timeout} s")
+def test_estop_says_when_the_actor_does_not_exist_or_does_not_answer():
+    with RouterThread() as router, open_session(router.client_options()) as session:
+        start = time.monotonic()
+        result = invoke(["estop", "car-9", "--run", "r9", "--timeout", "0.6", "--connect", router.endpoint])
+        took = time.monotonic() - start
+        assert result.exit_code == 1, result.output
+        assert "no actor car-9 in run r9" in " ".join(result.output.split()) and "e-stop sent" not in result.output
+        assert 0.6 <= took < 5.0
+        # An actor on the bus (its token) that does not answer: sent, but not acknowledged.
+        token = declare_alive(session, "r9", "actor", "car-9")
+        result = invoke(["estop", "car-9", "--run", "r9", "--timeout", "0.6", "--connect", router.endpoint])
+        token.undeclare()
+    assert result.exit_code == 1, result.output
+    assert "not acknowledged within 0.6 s" in " ".join(result.output.split())
 
 
 def test_estop_refuses_a_bad_actor_id():
