@@ -49,6 +49,9 @@ from services.monitor.settings import MonitorSettings
 
 log = logging.getLogger(__name__)
 
+MAX_ROADS = 64
+"""Scenarios whose road is drawn, at most."""
+
 # Colours (RGBA): who drove a step, and the markers.
 POLICY_COLOR = 0x1F77B4FF  # blue
 EXPERT_COLOR = 0xFF7F0EFF  # orange
@@ -90,6 +93,10 @@ class MonitorCounters:
     cameras: int = 0
     roads: int = 0
     summaries: int = 0
+    repeated: int = 0
+    """Verdicts for a step already drawn (heartbeats, answers to a resent state)."""
+    crowded: int = 0
+    """Messages of an actor id refused because `max_actors` actors with liveliness tokens are drawn already (counted by the service)."""
 
 
 @dataclass
@@ -147,6 +154,8 @@ class _Actor:
         """Labelled frames of this actor's segments the learner stored."""
         self.latest: tuple | None = None
         """(step, sim_time, wall, x, y) of the newest state, for `position`."""
+        self.last_verdict: tuple[int, int] = (-1, -1)
+        """(episode, step) of the newest verdict: the same one again (a heartbeat, an answer to a resend) is drawn once."""
 
     def remember(self, episode: int, step: int, x: float, y: float, sim_time: float) -> None:
         self.history[(episode, step)] = (x, y, sim_time)
@@ -205,6 +214,10 @@ class Monitor:
 
     def on_verdict(self, actor_id: str, verdict: Verdict, wall: float) -> None:
         actor = self._actor(actor_id)
+        if (verdict.episode, verdict.step) == actor.last_verdict:
+            self.counters.repeated += 1
+            return
+        actor.last_verdict = (verdict.episode, verdict.step)
         episode, was_on = actor.takeover
         if episode != verdict.episode:
             was_on = False  # a new episode starts with the policy driving
@@ -264,6 +277,9 @@ class Monitor:
         """The road's lines, drawn once per scenario as static data (they hold on every timeline)."""
         if msg.scenario in self.roads:
             return
+        if len(self.roads) >= MAX_ROADS:
+            self.counters.ignored_values += 1  # made-up scenario names must not grow the recording without end
+            return
         self.roads.add(msg.scenario)
         self.counters.roads += 1
         self.rec.log(road_path(msg.scenario), rr.LineStrips2D([np.asarray(line) for line in msg.lines], colors=[ROAD_COLOR], radii=[ROAD_RADIUS]), static=True)
@@ -322,6 +338,16 @@ class Monitor:
 
     def close(self, wall: float) -> None:
         self.flush(wall, final=True)
+
+    def forget(self, actor_id: str, wall: float) -> None:
+        """Write what is buffered for ``actor_id`` and drop it from memory (its liveliness token went,
+        or it made room for another); what was drawn stays in the recording."""
+        actor = self.actors.pop(actor_id, None)
+        if actor is None:
+            return
+        self._flush_states(actor)
+        self._flush_verdicts(actor, wall, final=True)
+        self._buffered = sum(len(a.pending) for a in self.actors.values())
 
     # -- internals ---------------------------------------------------------------------
 

@@ -10,7 +10,10 @@ that starts late (or restarts) draws the road and knows the iteration at once. W
 and the learner's metrics carry ``learner/version``. Zenoh's callbacks only put the
 sample into a bounded `Inbox` (dropping the oldest when it is full, and counting);
 `MonitorService.run` drains it, decodes, hands each message to the pure `Monitor`
-and flushes it to the recording, which is always ``runs/<run>/monitor.rrd``. A message
+and flushes it to the recording, which is always ``runs/<run>/monitor.rrd``. What it
+keeps per actor is bounded and follows liveliness: a `Roster` (common/roster.py) admits
+at most ``max_actors`` ids; an actor whose token goes, or an id that never shows one
+within the grace, is written out and forgotten (`Monitor.forget`). A message
 that fails validation, or whose key names another actor than its payload, is logged,
 counted (``monitor/refused``) and dropped::
 
@@ -41,6 +44,7 @@ from common.codec import (
     decode_verdict,
     encode_metrics,
 )
+from common.roster import Roster
 from services.monitor.inbox import Inbox
 from services.monitor.monitor import Monitor, MonitorSettings
 from services.monitor.viewer import RRD_NAME, Recording, ViewerSettings, open_recording
@@ -78,6 +82,7 @@ class MonitorService:
         self.recording: Recording = recording if recording is not None else open_recording(run, self.path, viewer)
         self.monitor = Monitor(self.recording.stream, self.settings)
         self.inbox = Inbox(self.settings.queue_size)
+        self.roster = Roster(self.settings.roster)
         self.received = 0
         self._closed = False
         self._subs = []
@@ -133,15 +138,18 @@ class MonitorService:
 
     def run(self, stop: threading.Event) -> None:
         s = self.settings
-        last_flush = last_stats = last_report = time.monotonic()
+        last_flush = last_stats = last_report = last_expire = time.monotonic()
         reported_drops = 0
         try:
             while not stop.is_set():
                 for kind, sample, wall in self.inbox.drain(max_items=1024, timeout=0.05):
                     self.handle(kind, sample, wall)
-                for event in self._alive.poll():
-                    self.monitor.on_alive(event.role, event.ident, event.alive, time.time())
+                self._follow_liveliness()
                 now = time.monotonic()
+                if now - last_expire >= 1.0:
+                    self.roster.expire(now)
+                    self._forget_gone()
+                    last_expire = now
                 if now - last_flush >= s.flush_every_s or self.monitor.buffered >= s.flush_rows:
                     self.monitor.flush(time.time())
                     last_flush = now
@@ -166,13 +174,15 @@ class MonitorService:
                 state = decode_state(payload)
                 if state.actor_id != actor_id:
                     raise CodecError(f"state of {state.actor_id!r} published on the key of {actor_id!r}")
-                self.monitor.on_state(state, wall)
+                if self._admit(actor_id):
+                    self.monitor.on_state(state, wall)
             elif kind == VERDICT:
                 chunks = _key_chunks(self.run_name, key)
                 actor_id, verdict = decode_verdict(payload)
                 if len(chunks) != 3 or chunks[0] != "overseer" or chunks[1] != actor_id:
                     raise CodecError(f"verdict for {actor_id!r} on another key")
-                self.monitor.on_verdict(actor_id, verdict, wall)
+                if self._admit(actor_id):
+                    self.monitor.on_verdict(actor_id, verdict, wall)
             elif kind == METRICS:
                 chunks = _key_chunks(self.run_name, key)
                 msg = decode_metrics(payload)
@@ -185,25 +195,47 @@ class MonitorService:
                 camera = decode_camera(payload)
                 if keys.parse_actor_key(self.run_name, key, "camera") != camera.actor_id:
                     raise CodecError(f"camera of {camera.actor_id!r} on another key")
-                self.monitor.on_camera(camera, wall)
+                if self._admit(camera.actor_id):
+                    self.monitor.on_camera(camera, wall)
             elif kind == ROAD:
                 road = decode_road(payload)
                 if keys.parse_actor_key(self.run_name, key, "road") != road.actor_id:
                     raise CodecError(f"road of {road.actor_id!r} on another key")
                 self.monitor.on_road(road, wall)
             elif kind == SUMMARY:
-                self.monitor.on_summary(decode_summary(payload), wall)
+                summary = decode_summary(payload)
+                if self._admit(summary.actor_id):
+                    self.monitor.on_summary(summary, wall)
         except (CodecError, keys.KeyNameError) as e:
             self.monitor.counters.refused += 1
             log.warning("refused a %s on %s: %s", kind, key, e)
+
+    def _admit(self, actor_id: str) -> bool:
+        """May this actor's message be drawn? Not if `max_actors` actors with liveliness tokens are drawn already (counted)."""
+        if self.roster.admit(actor_id, time.monotonic()):
+            self._forget_gone()
+            return True
+        self.monitor.counters.crowded += 1
+        return False
+
+    def _follow_liveliness(self) -> None:
+        for event in self._alive.poll():
+            self.monitor.on_alive(event.role, event.ident, event.alive, time.time())
+            if event.role == "actor":
+                self.roster.on_alive(event.ident, event.alive, time.monotonic())
+        self._forget_gone()
+
+    def _forget_gone(self) -> None:
+        for actor_id in self.roster.gone():
+            self.monitor.forget(actor_id, time.time())
 
     def _report(self, dropped: int) -> None:
         c = self.monitor.counters
         level = logging.WARNING if dropped else logging.INFO
         log.log(
             level,
-            "received %d (states %d, verdicts %d, metrics %d), refused %d, dropped %d (inbox full), actors %d",
-            self.received, c.states, c.verdicts, c.metrics, c.refused, dropped, len(self.monitor.actors),
+            "received %d (states %d, verdicts %d, metrics %d), refused %d, dropped %d (inbox full), actors %d (%d refused for room)",
+            self.received, c.states, c.verdicts, c.metrics, c.refused, dropped, len(self.monitor.actors), c.crowded,
         )  # fmt: skip
 
     def close(self) -> None:

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 from common import keys
 from common.bus import BusSettings
+from common.roster import RosterSettings
 from common.settings import flag, only
 
 DEFAULT_GRPC_PORT = 9876
@@ -79,6 +80,8 @@ class MonitorSettings:
     """States remembered per actor to place takeover markers (a verdict names a step, not a position)."""
     verdict_wait_s: float = 2.0
     """How long a verdict may wait for its state before its scalars are written without sim_time and its marker is given up."""
+    roster: RosterSettings = field(default_factory=lambda: RosterSettings(max_actors=64))
+    """How many actors are drawn at once (each keeps ``history_steps`` states in memory), and for how long one with no liveliness token."""
 
     def __post_init__(self):
         if self.queue_size < 1:
@@ -103,7 +106,7 @@ class MonitorServiceSettings:
         default_factory=ViewerSettings, metadata=only(renamed={"mode": "viewer", "url": "viewer-url", "grpc_port": "viewer-port", "web_port": "web-port"})
     )
     """The live viewer, if any."""
-    monitor: MonitorSettings = field(default_factory=MonitorSettings, metadata=only("queue_size", renamed={"flush_every_s": "flush-every"}))
+    monitor: MonitorSettings = field(default_factory=MonitorSettings, metadata=only("queue_size", "roster.max_actors", renamed={"flush_every_s": "flush-every"}))
     """Batching and reporting (the rest of it in a config file)."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the monitor joins the bus."""

@@ -377,7 +377,7 @@ def test_the_service_answers_the_watched_actor_only(router):
                 assert v.action is None if v.step not in HELD else np.array_equal(v.action, np.array(HELD[v.step], np.float32))
             assert got.empty()
             # The service counts a verdict just after putting it: the last count may trail its verdict.
-            assert wait_until(lambda: dataclasses.astuple(service.counters) == (16, 16, len(HELD), 0), timeout=2), service.counters
+            assert wait_until(lambda: dataclasses.astuple(service.counters)[:4] == (16, 16, len(HELD), 0), timeout=2), service.counters
         sub.undeclare()
     assert not thread.is_alive()
 
@@ -557,7 +557,7 @@ def test_the_service_drives_any_overseer_through_the_protocol(router):
             token.undeclare()  # car-1 is gone: the service tells the overseer
             assert wait_until(lambda: overseer.forgotten == ["car-1"], timeout=5)
             assert wait_until(lambda: overseer.calls["idle"] >= 2, timeout=5)
-            assert got.empty() and wait_until(lambda: dataclasses.astuple(service.counters) == (6, 6, 3, 0), timeout=2), service.counters
+            assert got.empty() and wait_until(lambda: dataclasses.astuple(service.counters)[:4] == (6, 6, 3, 0), timeout=2), service.counters
         sub.undeclare()
     assert not thread.is_alive()
     assert (overseer.calls["describe"], overseer.calls["watches"], overseer.calls["judge"]) == (1, 12, 6)
