@@ -27,25 +27,38 @@ ROOT = Path(__file__).parent.parent
 
 
 class Cluster(cluster.Cluster):
-    def __init__(self, tmp_path: Path, run: str):
+    """``router_process``: the router is an ``lfi router`` child process (service "router") that a test
+    can kill and start again (`start_router`) on the same port, instead of a thread of the test."""
+
+    def __init__(self, tmp_path: Path, run: str, router_process: bool = False):
         self.tmp = Path(tmp_path)
         self.runs_dir = self.tmp / "runs"
         super().__init__(run, self.tmp / "logs", command=LFI, cwd=ROOT, grace_s=15.0)
         self.router = RouterThread()
+        self.router_process = router_process
 
     @property
     def endpoint(self) -> str:
         return self.router.endpoint
 
+    def start_router(self) -> None:
+        """Start the ``lfi router`` process on the cluster's port; returns once it listens."""
+        super().start("router", "router", "--listen", self.endpoint, stop_last=True)
+        self.wait_for_log("router", r"listening on", 60, since=self.log("router").count("listening on"))
+
     def __enter__(self) -> Cluster:
-        self.router.__enter__()
+        if self.router_process:
+            self.start_router()
+        else:
+            self.router.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
         try:
             self.close()
         finally:
-            self.router.__exit__(*exc)
+            if not self.router_process:
+                self.router.__exit__(*exc)
 
     def common(self, command: str) -> list[str]:
         args = ["--run", self.run, "--connect", self.endpoint]
@@ -56,12 +69,13 @@ class Cluster(cluster.Cluster):
     def start(self, name: str, command: str, *args: str, **options) -> subprocess.Popen:  # type: ignore[override]
         return super().start(name, command, *self.common(command), *args, **options)
 
-    def wait_for_log(self, name: str, pattern: str, timeout: float = 60.0) -> re.Match:
+    def wait_for_log(self, name: str, pattern: str, timeout: float = 60.0, since: int = 0) -> re.Match:
+        """The first match of ``pattern`` in ``name``'s log, after its first ``since`` matches (those already there)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            m = re.search(pattern, self.log(name))
-            if m:
-                return m
+            found = list(re.finditer(pattern, self.log(name)))
+            if len(found) > since:
+                return found[since]
             proc = self.procs.get(name)
             if proc is not None and proc.poll() is not None:
                 raise AssertionError(f"{name} exited with {proc.returncode} before logging {pattern!r}:\n{self.log(name)[-3000:]}")

@@ -167,13 +167,13 @@ class BusOverseerLink:
         """The verdict for (episode, step); the state is sent again while it does not come (`LinkSettings`)."""
         s = self.settings
         start = time.monotonic()
-        resend_at, backoff, said = start + s.resend_s, s.resend_s, False
+        resend_at, backoff, said, tries = start + s.resend_s, s.resend_s, False, 0
         while True:
             verdict = self._next(timeout=0.05)
             if verdict is not None:
                 self._newest = verdict
                 if (verdict.episode, verdict.step) == (episode, step):
-                    if said:
+                    if said or tries:
                         log.info("the overseer answers again (episode %d step %d, after %.1f s)", episode, step, time.monotonic() - start)
                     self.driver = int(verdict.takeover)
                     return verdict
@@ -190,6 +190,7 @@ class BusOverseerLink:
                 )
             if now >= resend_at:
                 self.resent += 1
+                tries += 1
                 log.warning("no verdict for episode %d step %d after %.1f s: sending its state again", episode, step, now - start)
                 self._put()
                 backoff = min(2 * backoff, RESEND_MAX_S)

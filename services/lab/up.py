@@ -5,8 +5,11 @@ processes (`services.lab.cluster.Cluster`, logs in ``runs/<run>/logs/<service>.l
 waits until each is on the bus, then follows the run there (`services.lab.progress`):
 live on a terminal, one line per phase elsewhere. When the learner has finished it
 stops the rest and prints the per-iteration table (from ``runs/<run>/metrics.jsonl``).
-A service that dies on the way is named, with the tail of its log, and the run stops
-with a non-zero status; Ctrl-C or TERM stops every process it started.
+A service that crashes on the way is restarted, with a line on the terminal (the learner
+with ``--resume``; at most ``--restarts`` times within ``--restart-window``:
+services/lab/supervise.py); one that dies otherwise, or crashes again past that, is named
+with the tail of its log and the run stops with a non-zero status; Ctrl-C or TERM stops
+every process it started.
 
 With ``--connect ENDPOINT`` it starts only actors, joined to that router (another
 host's learner runs the schedule; ``--run`` names its run). Their ids are
@@ -41,12 +44,13 @@ import typer
 from common import keys
 from common.backends import BackendName, SimulatorName
 from common.bus import BusSettings
-from common.settings import CONFIG_NAME, dump, without
+from common.settings import CONFIG_NAME, dump, flag, without
 from services.learner.settings import ExperimentSettings, LearnerServiceSettings
 
 if TYPE_CHECKING:
     from services.lab.cluster import Cluster
     from services.lab.progress import PlainView, ProgressFeed, RichView, RunProgress
+    from services.lab.supervise import Supervisor
 
 
 class Viewer(StrEnum):
@@ -80,6 +84,10 @@ class UpSettings:
     """Start only actors, joined to this router, e.g. tcp/HOST:7447 (another host runs the learner)."""
     id_prefix: str | None = None
     """Actor ids are <id-prefix>-<i>; default car or truck, or with --connect <this host's name>-car (truck)."""
+    restarts: int = 3
+    """A service that crashes is restarted (the learner with --resume), at most this many times within --restart-window; 0: a crash ends the run."""
+    restart_window_s: float = field(default=300.0, metadata=flag("restart-window"))
+    """The window of --restarts, s: one more crash within it is a crash loop and ends the run."""
 
     def __post_init__(self):
         if self.actors < 1:
@@ -91,6 +99,8 @@ class UpSettings:
             )
         if not 0 < self.port < 65536:
             raise ValueError(f"--port {self.port} is not a TCP port")
+        if self.restarts < 0 or not self.restart_window_s > 0:
+            raise ValueError("--restarts must be >= 0 and --restart-window > 0")
         if self.id_prefix is not None:
             keys.validate_name(self.id_prefix, "--id-prefix")
         if self.connect is not None:
@@ -269,8 +279,10 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
     """Start the plan, wait for it on the bus, show its progress until the run is over."""
     from common.bus import ZenohOptions
     from services.lab.progress import PlainView, ProgressFeed, RichView
+    from services.lab.supervise import Supervisor
 
     planned = plan(s)
+    supervisor = Supervisor(c, {p.name: p for p in planned}, restarts=s.restarts, window_s=s.restart_window_s, say=say, run_dir=s.run_dir)
     if s.connect is None:
         write_learner_config(s)
         start(c, planned[0])
@@ -288,7 +300,7 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
         c.wait_on_bus([p.name for p in planned], timeout=300)
         say(f"{len(planned)} services on the bus ({s.endpoint}, run {s.run})")
         with RichView(progress) if sys.stdout.isatty() else PlainView(progress) as view:
-            watch(c, s, feed, view)
+            watch(c, s, feed, view, supervisor)
     finally:
         feed.close()
 
@@ -298,8 +310,9 @@ def start(c: Cluster, p: Planned) -> None:
     say(f"{p.name} (pid {proc.pid}) -> {c.logs / (p.name + '.log')}")
 
 
-def watch(c: Cluster, s: UpSettings, feed: ProgressFeed, view: PlainView | RichView) -> None:
-    """Until the run is over: the learner finished (or, with --connect, every actor did); a death raises `ServiceDied`."""
+def watch(c: Cluster, s: UpSettings, feed: ProgressFeed, view: PlainView | RichView, supervisor: Supervisor) -> None:
+    """Until the run is over: the learner finished (or, with --connect, every actor did); a crash is restarted
+    (`services.lab.supervise.Supervisor`), any other death, or a crash loop, raises `ServiceDied`."""
     actors = {f"actor-{i}" for i in range(s.actors)}
     finished: set[str] = set()
     while True:
@@ -310,7 +323,7 @@ def watch(c: Cluster, s: UpSettings, feed: ProgressFeed, view: PlainView | RichV
                 if name in actors and feed.progress.phase[1] != "done":  # e-stopped: the run goes on without it
                     say(f"{name} ended before the run did")
             else:
-                raise c.died(name)
+                supervisor.restart(name, code)
         feed.progress.alive = {ident for role, ident in c.alive if role == "actor"}
         view.update()
         if "learner" in finished or (s.connect is not None and actors <= finished):

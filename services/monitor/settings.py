@@ -106,7 +106,9 @@ class MonitorServiceSettings:
         default_factory=ViewerSettings, metadata=only(renamed={"mode": "viewer", "url": "viewer-url", "grpc_port": "viewer-port", "web_port": "web-port"})
     )
     """The live viewer, if any."""
-    monitor: MonitorSettings = field(default_factory=MonitorSettings, metadata=only("queue_size", "roster.max_actors", renamed={"flush_every_s": "flush-every"}))
+    monitor: MonitorSettings = field(
+        default_factory=MonitorSettings, metadata=only("queue_size", "roster.max_actors", renamed={"flush_every_s": "flush-every"})
+    )
     """Batching and reporting (the rest of it in a config file)."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the monitor joins the bus."""
