@@ -244,7 +244,7 @@ def test_refused_weights_brake_the_truck_briefly_and_lfi_estop_stops_it_for_good
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             done_at = time.monotonic()
-            assert sent.returncode == 0 and "e-stop sent to truck-0" in sent.stdout, sent.stderr
+            assert sent.returncode == 0 and "e-stop acknowledged by truck-0" in sent.stdout, sent.stderr
             assert c.wait("truck", 30) == 0
             # the overseer still answers, so only the e-stop can have braked it, and it brakes
             # before the command has even finished (the put is sent before the session closes)

@@ -42,7 +42,7 @@ import time
 import zenoh
 
 from common import keys
-from common.bus import declare_alive, put_reliable, put_safety, watch_alive
+from common.bus import declare_alive, put_latest, put_safety, watch_alive
 from common.codec import CodecError, StateMessage, decode_state, encode_metrics, encode_verdict
 from common.oversight import OverseerSettings
 from common.roster import Roster, RosterSettings
@@ -239,7 +239,9 @@ class OverseerService:
             "overseer/inbox_dropped": self.inbox.counters.dropped,
             "overseer/superseded": self.inbox.counters.superseded,
         }
-        put_reliable(self.session, keys.metrics(self.run_name, "overseer", self.overseer_id), encode_metrics("overseer", self.overseer_id, values))
+        # Never a blocking put from this session: at the router it would hold up the verdicts behind it
+        # while a subscriber of the metrics (a paused monitor) does not read. Counters can be dropped.
+        put_latest(self.session, keys.metrics(self.run_name, "overseer", self.overseer_id), encode_metrics("overseer", self.overseer_id, values))
 
 
 def _watchdog_s(state: StateMessage) -> float | None:
