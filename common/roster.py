@@ -6,7 +6,9 @@ the bus could make up thousands. A `Roster` admits at most ``max_actors`` ids. A
 whose liveliness token is there (*alive*) stays until its token goes. An id seen only
 in messages (*provisional*: an actor whose token has not arrived yet, or a made-up one)
 stays at most ``grace_s`` without a token and is the first to go, oldest first, when
-another needs room. The service forgets its state of every id `gone` returns::
+another needs room. An id whose token comes while every kept id is alive waits (at most
+``max_actors`` of them) and is kept as soon as another's token goes. The service forgets
+its state of every id `gone` returns::
 
     roster = Roster(RosterSettings(max_actors=256, grace_s=30.0))
     if roster.admit(actor_id, now):          # a message of actor_id: may I keep state for it?
@@ -59,6 +61,8 @@ class Roster:
         self._provisional: collections.OrderedDict[str, float] = collections.OrderedDict()
         """id -> when it was first seen, oldest first."""
         self._gone: list[str] = []
+        self._waiting: collections.OrderedDict[str, None] = collections.OrderedDict()
+        """Ids whose token came while every kept id was alive, oldest first: kept as soon as one goes (at most ``max_actors``)."""
 
     def __contains__(self, ident: str) -> bool:
         return ident in self._alive or ident in self._provisional
@@ -82,17 +86,24 @@ class Roster:
     def on_alive(self, ident: str, alive: bool, now: float) -> None:
         """``ident``'s liveliness token came (kept while it stays, if there is room) or went (forgotten)."""
         if not alive:
+            self._waiting.pop(ident, None)
             if ident in self:
                 self._alive.discard(ident)
                 self._provisional.pop(ident, None)
                 self._gone.append(ident)
                 self.counters.departed += 1
+                if self._waiting:  # room now for the first alive id that found none
+                    self._alive.add(self._waiting.popitem(last=False)[0])
             return
         if ident in self._alive:
             return
         if ident in self._provisional or self._room(ident):
             self._provisional.pop(ident, None)
             self._alive.add(ident)
+        elif ident not in self._waiting:
+            self._waiting[ident] = None
+            if len(self._waiting) > self.settings.max_actors:
+                self._waiting.popitem(last=False)
 
     def expire(self, now: float) -> None:
         """Forget the provisional ids that have had no token for ``grace_s``."""

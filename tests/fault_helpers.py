@@ -17,21 +17,30 @@ again::
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import queue
 import selectors
 import signal
 import socket
+import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from cluster_helpers import Cluster
-from common.bus import open_session, put_latest
+from common import keys
+from common.bus import STATE_PRIORITY, declare_alive, open_session, put_latest, put_reliable, put_safety
+from common.codec import decode_metrics, decode_verdict, encode_state, encode_verdict
+from common.driving import Features, Verdict
 from services.lab import cluster
 from test_truck_cluster import BRAKE, CENTRE, CRUISE, TRUCK_TOML, PtyController, truck_learner_args
-from zenoh_helpers import free_port
+from zenoh_helpers import RouterThread, free_port
 
+ROOT = Path(__file__).resolve().parent.parent
+"""This checkout: the code the helpers run (pass another tree for a baseline)."""
 WATCHDOG_S = 0.25
 """The truck's watchdog as deployed (services/actor/truck_settings.py)."""
 CAUSES = ("overseer", "link", "pause")
@@ -206,3 +215,180 @@ class BrakeBench:
     def _start_overseer(self) -> None:
         self.overseers += 1
         self.cluster.start(self._overseer, "overseer", "--profile", "truck")
+
+
+# -- floods ------------------------------------------------------------------------------------
+
+BASE = Features(
+    step=0, sim_time=0.0, distance=0.0, speed=20.0, command=0, lateral_offset=0.0, heading_error=0.0,
+    lane_width=4.0, corridor_lo=-2.0, corridor_hi=2.0, curvature=0.0, gap=200.0, ttc=100.0,
+    clear_left=10.0, clear_right=10.0, on_road=True, crashed=False, x=0.0, y=0.0, heading=0.0,
+    yaw_rate=0.0, target_speed=20.0, max_steering=0.25, wheelbase_half=2.5,
+)  # fmt: skip
+
+
+def state(actor_id: str, step: int, episode: int = 0) -> bytes:
+    """A valid state of ``actor_id`` at ``step`` (a car driving straight down its lane)."""
+    f = dataclasses.replace(BASE, step=step, sim_time=0.2 * step, distance=4.0 * step, x=4.0 * step)
+    return encode_state(actor_id, episode, f, {}, policy_version=0, driver=0)
+
+
+def flood(session, run: str, states: int, ids: int, prefix: str = "forged") -> float:
+    """Put ``states`` valid states round-robin under ``ids`` made-up actor ids (no liveliness token); seconds it took."""
+    start = time.monotonic()
+    for n in range(states):
+        i = n % ids
+        ident = f"{prefix}-{i}"
+        session.put(keys.actor_state(run, ident), state(ident, n // ids), congestion_control=zenoh.CongestionControl.BLOCK)
+    return time.monotonic() - start
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid``, MB (0 once it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except FileNotFoundError:
+        pass
+    return 0.0
+
+
+class Sampler:
+    """Samples the resident memory of some processes every ``every_s`` in a thread: (t, {name: MB}) rows."""
+
+    def __init__(self, pids: dict[str, int], every_s: float = 0.2):
+        self.pids, self.every_s = pids, every_s
+        self.rows: list[tuple[float, dict[str, float]]] = []
+        self.t0 = time.monotonic()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self.rows.append((time.monotonic() - self.t0, {name: rss_mb(pid) for name, pid in self.pids.items()}))
+
+    def __enter__(self) -> Sampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2)
+
+    def peak(self, name: str) -> float:
+        return max(row[name] for _, row in self.rows)
+
+
+def memory_under_flood(tree: Path, out: Path, states: int = 100_000, ids: int = 1_000, settle_s: float = 8.0) -> dict:
+    """An overseer and a monitor of the code in ``tree`` (this checkout, or another for a baseline) under ``states``
+    forged states from ``ids`` made-up ids: their memory sampled throughout, the recording's size, the monitor's log."""
+    run = "flood"
+    with RouterThread() as router:
+        with cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"], cwd=tree) as c:
+            common = ("--run", run, "--connect", router.endpoint)
+            c.start("overseer", "overseer", *common, token=("overseer", "sim"))
+            c.start("monitor", "monitor", *common, "--runs-dir", str(out), token=("monitor", "main"))
+            c.join(router.client_options())
+            c.wait_on_bus(["overseer", "monitor"], timeout=120)
+            pids = {"overseer": c.procs["overseer"].pid, "monitor": c.procs["monitor"].pid}
+            kept: list[int] = []  # the overseer's count of actors it keeps state for, as it publishes it
+
+            def on_metrics(sample) -> None:
+                with contextlib.suppress(Exception):  # a baseline's overseer may not publish the count
+                    kept.append(int(decode_metrics(sample.payload.to_bytes()).values["overseer/actors"]))
+
+            with Sampler(pids) as sampler, open_session(router.client_options()) as forger:
+                sub = forger.declare_subscriber(keys.metrics(run, "overseer", "sim"), on_metrics)
+                time.sleep(1.0)
+                flood_s = flood(forger, run, states, ids)
+                time.sleep(settle_s)
+                sub.undeclare()
+            c.stop(["monitor"])
+            monitor_log = c.log("monitor")
+    rrd = out / run / "monitor.rrd"
+    size = rrd.stat().st_size / 1e6 if rrd.exists() else 0.0
+    return {"rows": sampler.rows, "flood_s": flood_s, "rrd_mb": size, "monitor_log": monitor_log, "overseer_kept": kept}
+
+
+def verdict_latency_under_flood(tree: Path, out: Path, forged: int = 20_000, ids: int = 1_000, tries: int = 3) -> dict:
+    """Round trips (ms) of a real actor's state to its verdict through an overseer of the code in ``tree``: alone,
+    and each time right after ``forged`` states under ``ids`` made-up ids were put."""
+    run = "flood"
+    with RouterThread() as router:
+        with cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"], cwd=tree) as c:
+            c.start("overseer", "overseer", "--run", run, "--connect", router.endpoint)
+            with open_session(router.client_options()) as actor, open_session(router.client_options()) as forger:
+                token = declare_alive(actor, run, "actor", "car-0")
+                arrived: queue.Queue = queue.Queue()
+                sub = actor.declare_subscriber(
+                    keys.overseer_command(run, "car-0"), lambda s: arrived.put((time.perf_counter(), decode_verdict(s.payload.to_bytes())[1]))
+                )
+                step = 0
+
+                def round_trip(timeout: float) -> float | None:
+                    nonlocal step
+                    step += 1
+                    sent = time.perf_counter()
+                    put_latest(actor, keys.actor_state(run, "car-0"), state("car-0", step), express=True, priority=STATE_PRIORITY)
+                    while (left := sent + timeout - time.perf_counter()) > 0:
+                        try:
+                            at, verdict = arrived.get(timeout=left)
+                        except queue.Empty:
+                            break
+                        if verdict.step == step:
+                            return 1e3 * (at - sent)
+                    return None
+
+                deadline = time.monotonic() + 120
+                while round_trip(0.5) is None:  # the overseer is up and the route is there
+                    assert time.monotonic() < deadline and c.procs["overseer"].poll() is None, c.log("overseer")[-2000:]
+                time.sleep(1.0)
+                alone = [round_trip(5.0) for _ in range(20)]
+                flooded = []
+                for i in range(tries):
+                    flood(forger, run, forged, ids, prefix=f"forged{i}")
+                    flooded.append(round_trip(30.0))
+                    time.sleep(3.0)
+                sub.undeclare()
+                token.undeclare()
+    return {"alone_ms": alone, "flooded_ms": flooded}
+
+
+def publish_stall(out: Path, puts: int = 100, every_s: float = 0.01) -> dict:
+    """A monitor paused (SIGSTOP) while a flood fills its link: how long each verdict put takes and when a healthy
+    subscriber gets it, ms, for the verdicts' put (`put_safety`) and, after, for a blocking put (the put verdicts had before)."""
+    run = "stall"
+    key = keys.overseer_command(run, "car-0")
+    out_ms: dict = {}
+    with RouterThread() as router:
+        with cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"]) as c:
+            c.start("monitor", "monitor", "--run", run, "--connect", router.endpoint, "--runs-dir", str(out), token=("monitor", "main"))
+            c.join(router.client_options())
+            c.wait_on_bus(["monitor"], timeout=120)
+            with open_session(router.client_options()) as overseer, open_session(router.client_options()) as truck:
+                arrived: dict[int, float] = {}
+                sub = truck.declare_subscriber(key, lambda s: arrived.setdefault(decode_verdict(s.payload.to_bytes())[1].step, time.perf_counter()))
+                time.sleep(1.0)
+                c.procs["monitor"].send_signal(signal.SIGSTOP)
+                try:
+                    junk = bytes(256 * 1024)
+                    for _ in range(400):  # fill the monitor's link: its socket, then the router's queue towards it
+                        put_latest(overseer, keys.actor_camera(run, "flood"), junk)
+                    for name, put in (("safety", put_safety), ("blocking", lambda s, k, p: put_reliable(s, k, p, express=True))):
+                        base = len(out_ms) * puts
+                        puts_ms, sent = [], {}
+                        for i in range(puts):
+                            payload = encode_verdict("car-0", Verdict(0, base + i, False, False, None))
+                            sent[base + i] = t = time.perf_counter()
+                            put(overseer, key, payload)
+                            puts_ms.append(1e3 * (time.perf_counter() - t))
+                            put_latest(overseer, keys.actor_camera(run, "flood"), junk)  # keep it full
+                            time.sleep(every_s)
+                        time.sleep(1.0)
+                        delivered = [1e3 * (arrived[s] - t) for s, t in sent.items() if s in arrived]
+                        out_ms[name] = {"put_ms": puts_ms, "delivered_ms": delivered, "lost": puts - len(delivered)}
+                finally:
+                    c.procs["monitor"].send_signal(signal.SIGCONT)
+                sub.undeclare()
+    return out_ms

@@ -95,8 +95,8 @@ class MonitorCounters:
     summaries: int = 0
     repeated: int = 0
     """Verdicts for a step already drawn (heartbeats, answers to a resent state)."""
-    crowded: int = 0
-    """Messages of an actor id refused because `max_actors` actors with liveliness tokens are drawn already (counted by the service)."""
+    unconfirmed: int = 0
+    """Messages of an actor id without a liveliness token (or past `max_actors` of them), not drawn (counted by the service)."""
 
 
 @dataclass

@@ -11,9 +11,10 @@ and the learner's metrics carry ``learner/version``. Zenoh's callbacks only put 
 sample into a bounded `Inbox` (dropping the oldest when it is full, and counting);
 `MonitorService.run` drains it, decodes, hands each message to the pure `Monitor`
 and flushes it to the recording, which is always ``runs/<run>/monitor.rrd``. What it
-keeps per actor is bounded and follows liveliness: a `Roster` (common/roster.py) admits
-at most ``max_actors`` ids; an actor whose token goes, or an id that never shows one
-within the grace, is written out and forgotten (`Monitor.forget`). A message
+keeps per actor is bounded and follows liveliness: only actors whose liveliness token is
+there are drawn, at most ``max_actors`` of them (a `Roster`, common/roster.py); messages
+of any other id are counted (``unconfirmed``) and dropped, and an actor whose token goes
+is written out and forgotten (`Monitor.forget`). A message
 that fails validation, or whose key names another actor than its payload, is logged,
 counted (``monitor/refused``) and dropped::
 
@@ -138,7 +139,7 @@ class MonitorService:
 
     def run(self, stop: threading.Event) -> None:
         s = self.settings
-        last_flush = last_stats = last_report = last_expire = time.monotonic()
+        last_flush = last_stats = last_report = time.monotonic()
         reported_drops = 0
         try:
             while not stop.is_set():
@@ -146,10 +147,6 @@ class MonitorService:
                     self.handle(kind, sample, wall)
                 self._follow_liveliness()
                 now = time.monotonic()
-                if now - last_expire >= 1.0:
-                    self.roster.expire(now)
-                    self._forget_gone()
-                    last_expire = now
                 if now - last_flush >= s.flush_every_s or self.monitor.buffered >= s.flush_rows:
                     self.monitor.flush(time.time())
                     last_flush = now
@@ -211,11 +208,11 @@ class MonitorService:
             log.warning("refused a %s on %s: %s", kind, key, e)
 
     def _admit(self, actor_id: str) -> bool:
-        """May this actor's message be drawn? Not if `max_actors` actors with liveliness tokens are drawn already (counted)."""
-        if self.roster.admit(actor_id, time.monotonic()):
-            self._forget_gone()
+        """May this actor's message be drawn? Only while its liveliness token is there (a made-up id never
+        is: drawing it would cost entities, memory and file); refusals are counted."""
+        if self.roster.is_alive(actor_id):
             return True
-        self.monitor.counters.crowded += 1
+        self.monitor.counters.unconfirmed += 1
         return False
 
     def _follow_liveliness(self) -> None:
@@ -234,8 +231,8 @@ class MonitorService:
         level = logging.WARNING if dropped else logging.INFO
         log.log(
             level,
-            "received %d (states %d, verdicts %d, metrics %d), refused %d, dropped %d (inbox full), actors %d (%d refused for room)",
-            self.received, c.states, c.verdicts, c.metrics, c.refused, dropped, len(self.monitor.actors), c.crowded,
+            "received %d (states %d, verdicts %d, metrics %d), refused %d, dropped %d (inbox full), actors %d (%d messages of actors without a token)",
+            self.received, c.states, c.verdicts, c.metrics, c.refused, dropped, len(self.monitor.actors), c.unconfirmed,
         )  # fmt: skip
 
     def close(self) -> None:

@@ -81,7 +81,7 @@ class MonitorSettings:
     verdict_wait_s: float = 2.0
     """How long a verdict may wait for its state before its scalars are written without sim_time and its marker is given up."""
     roster: RosterSettings = field(default_factory=lambda: RosterSettings(max_actors=64))
-    """How many actors are drawn at once (each keeps ``history_steps`` states in memory), and for how long one with no liveliness token."""
+    """How many actors (with liveliness tokens) are drawn at once; each keeps ``history_steps`` states in memory."""
 
     def __post_init__(self):
         if self.queue_size < 1:

@@ -124,6 +124,8 @@ def test_a_run_is_recorded_with_the_published_values(router, tmp_path):
     metrics = {"losses/loss": 0.7, "losses/d_plus": 0.3, "losses/d_minus": 1.2, "learner/version": 3, "data/frames": 500, "lag/mean": 0.5, "note": "text"}
     with Running(router, tmp_path) as mon, open_session(router.client_options()) as pub:
         token = declare_alive(pub, RUN, "actor", "a")
+        token_b = declare_alive(pub, RUN, "actor", "b")
+        assert wait_until(lambda: all(mon.service.roster.is_alive(a) for a in ("a", "b")), timeout=5)  # only actors on the bus are drawn
         for step in range(N):
             for actor in ("a", "b"):
                 put_reliable(pub, keys.actor_state(RUN, actor), state(actor, step))
@@ -137,7 +139,9 @@ def test_a_run_is_recorded_with_the_published_values(router, tmp_path):
         assert wait_until(lambda: mon.service.monitor.services.get(("actor", "a")) is True, timeout=5)
         token.undeclare()
         assert wait_until(lambda: mon.service.monitor.services.get(("actor", "a")) is False, timeout=5)
+        assert wait_until(lambda: "a" not in mon.service.monitor.actors, timeout=5)  # its token went: forgotten, after writing it out
         svc = mon.service
+        token_b.undeclare()
     assert svc.monitor.counters.refused == 1
     rows = read_rrd(tmp_path / RUN / "monitor.rrd")
 
@@ -197,6 +201,8 @@ def test_a_run_is_recorded_with_the_published_values(router, tmp_path):
 def test_a_flood_into_a_tiny_inbox_is_counted_and_the_monitor_goes_on(router, tmp_path):
     settings = MonitorSettings(queue_size=2)
     with Running(router, tmp_path, settings) as mon, open_session(router.client_options()) as pub:
+        tokens = [declare_alive(pub, RUN, "actor", a) for a in ("a", "late")]
+        assert wait_until(lambda: all(mon.service.roster.is_alive(a) for a in ("a", "late")), timeout=5)
         payloads = [state("a", s % 1000) for s in range(3000)]
         key = keys.actor_state(RUN, "a")
         for p in payloads:
@@ -207,10 +213,40 @@ def test_a_flood_into_a_tiny_inbox_is_counted_and_the_monitor_goes_on(router, tm
         put_reliable(pub, keys.actor_state(RUN, "late"), state("late", 7))
         assert wait_until(lambda: "late" in mon.service.monitor.actors, timeout=5)
         dropped = mon.service.inbox.dropped
+        for token in tokens:
+            token.undeclare()
     assert dropped + mon.service.received == mon.service.inbox.offered
     rows = read_rrd(tmp_path / RUN / "monitor.rrd")
     assert [tuple(p[0]) for _, p in by_step(rows["map/actors/late/trajectory"], "Points2D:positions")] == [xy("late", 7)]
     assert max(scalars(rows["monitor/dropped"])) == dropped > 0
+
+
+def test_only_actors_on_the_bus_are_drawn_at_most_max_actors_and_a_gone_one_is_forgotten(router, tmp_path):
+    from common.roster import RosterSettings
+
+    settings = MonitorSettings(roster=RosterSettings(max_actors=3))
+    with Running(router, tmp_path, settings) as mon, open_session(router.client_options()) as pub:
+        tokens = {a: declare_alive(pub, RUN, "actor", a) for a in ("r0", "r1", "r2", "r3")}
+        assert wait_until(lambda: sum(mon.service.roster.is_alive(a) for a in tokens) == 3, timeout=5)
+        for step in range(5):
+            for actor in [*tokens, *(f"forged-{i}" for i in range(200))]:
+                put_reliable(pub, keys.actor_state(RUN, actor), state(actor, step))
+        assert wait_until(lambda: mon.service.received >= 5 * 204, timeout=20), mon.service.received
+        drawn = set(mon.service.monitor.actors)
+        tokens["r0"].undeclare()
+        assert wait_until(lambda: "r0" not in mon.service.monitor.actors, timeout=5)
+        assert wait_until(lambda: mon.service.roster.is_alive("r3"), timeout=5)  # the room r0 left goes to r3, waiting on the bus
+        put_reliable(pub, keys.actor_state(RUN, "r3"), state("r3", 7))
+        assert wait_until(lambda: "r3" in mon.service.monitor.actors, timeout=5)
+        c = mon.service.monitor.counters
+        for token in list(tokens.values())[1:]:
+            token.undeclare()
+    assert drawn == {"r0", "r1", "r2"}  # the three that were first on the bus; r3 found no room
+    assert c.states == 16 and c.unconfirmed == 5 * 201
+    rows = read_rrd(tmp_path / RUN / "monitor.rrd")
+    assert not any(path.startswith(("map/actors/forged", "actors/forged")) for path in rows)
+    assert [s for s, _ in by_step(rows["map/actors/r3/trajectory"], "Points2D:positions")] == [7]
+    assert [s for s, _ in by_step(rows["map/actors/r0/trajectory"], "Points2D:positions")] == list(range(5))
 
 
 def test_inbox_drops_the_oldest_and_counts():
@@ -285,8 +321,9 @@ def test_cameras_the_road_segment_summaries_and_iteration_metrics_are_recorded(r
     with open_session(router.client_options()) as pub:
         # The actor's road is there before the monitor starts: the monitor must ask for it.
         queryable = pub.declare_queryable(keys.actor_road(RUN, "a"), lambda q: q.reply(keys.actor_road(RUN, "a"), road))
+        token = declare_alive(pub, RUN, "actor", "a")
         with Running(router, tmp_path) as mon:
-            assert wait_until(lambda: mon.service.monitor.counters.roads == 1, timeout=10)
+            assert wait_until(lambda: mon.service.monitor.counters.roads == 1 and mon.service.roster.is_alive("a"), timeout=10)
             put_reliable(pub, keys.actor_road(RUN, "b"), encode_road(RoadMessage("b", "track", lines[:1])))  # same scenario: drawn once
             for i, frame in enumerate(frames):
                 cam = CameraMessage("a", 0, 5 * i, i * 1.0, 0, "follow", i % 2, frame)
@@ -300,6 +337,7 @@ def test_cameras_the_road_segment_summaries_and_iteration_metrics_are_recorded(r
             assert wait_until(lambda: (c.cameras, c.summaries, c.metrics, c.refused) == (3, 2, 1, 1), timeout=10), c
             assert wait_until(lambda: mon.service.received >= 8, timeout=5)
         queryable.undeclare()
+        token.undeclare()
     assert c.roads == 1
     rows = read_rrd(tmp_path / RUN / "monitor.rrd")
     strips = [r["LineStrips2D:strips"] for r in rows["map/road/track"] if r.get("LineStrips2D:strips") is not None]
