@@ -284,28 +284,27 @@ def memory_under_flood(tree: Path, out: Path, states: int = 100_000, ids: int = 
     """An overseer and a monitor of the code in ``tree`` (this checkout, or another for a baseline) under ``states``
     forged states from ``ids`` made-up ids: their memory sampled throughout, the recording's size, the monitor's log."""
     run = "flood"
-    with RouterThread() as router:
-        with cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"], cwd=tree) as c:
-            common = ("--run", run, "--connect", router.endpoint)
-            c.start("overseer", "overseer", *common, token=("overseer", "sim"))
-            c.start("monitor", "monitor", *common, "--runs-dir", str(out), token=("monitor", "main"))
-            c.join(router.client_options())
-            c.wait_on_bus(["overseer", "monitor"], timeout=120)
-            pids = {"overseer": c.procs["overseer"].pid, "monitor": c.procs["monitor"].pid}
-            kept: list[int] = []  # the overseer's count of actors it keeps state for, as it publishes it
+    with RouterThread() as router, cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"], cwd=tree) as c:
+        common = ("--run", run, "--connect", router.endpoint)
+        c.start("overseer", "overseer", *common, token=("overseer", "sim"))
+        c.start("monitor", "monitor", *common, "--runs-dir", str(out), token=("monitor", "main"))
+        c.join(router.client_options())
+        c.wait_on_bus(["overseer", "monitor"], timeout=120)
+        pids = {"overseer": c.procs["overseer"].pid, "monitor": c.procs["monitor"].pid}
+        kept: list[int] = []  # the overseer's count of actors it keeps state for, as it publishes it
 
-            def on_metrics(sample) -> None:
-                with contextlib.suppress(Exception):  # a baseline's overseer may not publish the count
-                    kept.append(int(decode_metrics(sample.payload.to_bytes()).values["overseer/actors"]))
+        def on_metrics(sample) -> None:
+            with contextlib.suppress(Exception):  # a baseline's overseer may not publish the count
+                kept.append(int(decode_metrics(sample.payload.to_bytes()).values["overseer/actors"]))
 
-            with Sampler(pids) as sampler, open_session(router.client_options()) as forger:
-                sub = forger.declare_subscriber(keys.metrics(run, "overseer", "sim"), on_metrics)
-                time.sleep(1.0)
-                flood_s = flood(forger, run, states, ids)
-                time.sleep(settle_s)
-                sub.undeclare()
-            c.stop(["monitor"])
-            monitor_log = c.log("monitor")
+        with Sampler(pids) as sampler, open_session(router.client_options()) as forger:
+            sub = forger.declare_subscriber(keys.metrics(run, "overseer", "sim"), on_metrics)
+            time.sleep(1.0)
+            flood_s = flood(forger, run, states, ids)
+            time.sleep(settle_s)
+            sub.undeclare()
+        c.stop(["monitor"])
+        monitor_log = c.log("monitor")
     rrd = out / run / "monitor.rrd"
     size = rrd.stat().st_size / 1e6 if rrd.exists() else 0.0
     return {"rows": sampler.rows, "flood_s": flood_s, "rrd_mb": size, "monitor_log": monitor_log, "overseer_kept": kept}
@@ -315,43 +314,42 @@ def verdict_latency_under_flood(tree: Path, out: Path, forged: int = 20_000, ids
     """Round trips (ms) of a real actor's state to its verdict through an overseer of the code in ``tree``: alone,
     and each time right after ``forged`` states under ``ids`` made-up ids were put."""
     run = "flood"
-    with RouterThread() as router:
-        with cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"], cwd=tree) as c:
-            c.start("overseer", "overseer", "--run", run, "--connect", router.endpoint)
-            with open_session(router.client_options()) as actor, open_session(router.client_options()) as forger:
-                token = declare_alive(actor, run, "actor", "car-0")
-                arrived: queue.Queue = queue.Queue()
-                sub = actor.declare_subscriber(
-                    keys.overseer_command(run, "car-0"), lambda s: arrived.put((time.perf_counter(), decode_verdict(s.payload.to_bytes())[1]))
-                )
-                step = 0
+    with RouterThread() as router, cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"], cwd=tree) as c:
+        c.start("overseer", "overseer", "--run", run, "--connect", router.endpoint)
+        with open_session(router.client_options()) as actor, open_session(router.client_options()) as forger:
+            token = declare_alive(actor, run, "actor", "car-0")
+            arrived: queue.Queue = queue.Queue()
+            sub = actor.declare_subscriber(
+                keys.overseer_command(run, "car-0"), lambda s: arrived.put((time.perf_counter(), decode_verdict(s.payload.to_bytes())[1]))
+            )
+            step = 0
 
-                def round_trip(timeout: float) -> float | None:
-                    nonlocal step
-                    step += 1
-                    sent = time.perf_counter()
-                    put_latest(actor, keys.actor_state(run, "car-0"), state("car-0", step), express=True, priority=STATE_PRIORITY)
-                    while (left := sent + timeout - time.perf_counter()) > 0:
-                        try:
-                            at, verdict = arrived.get(timeout=left)
-                        except queue.Empty:
-                            break
-                        if verdict.step == step:
-                            return 1e3 * (at - sent)
-                    return None
+            def round_trip(timeout: float) -> float | None:
+                nonlocal step
+                step += 1
+                sent = time.perf_counter()
+                put_latest(actor, keys.actor_state(run, "car-0"), state("car-0", step), express=True, priority=STATE_PRIORITY)
+                while (left := sent + timeout - time.perf_counter()) > 0:
+                    try:
+                        at, verdict = arrived.get(timeout=left)
+                    except queue.Empty:
+                        break
+                    if verdict.step == step:
+                        return 1e3 * (at - sent)
+                return None
 
-                deadline = time.monotonic() + 120
-                while round_trip(0.5) is None:  # the overseer is up and the route is there
-                    assert time.monotonic() < deadline and c.procs["overseer"].poll() is None, c.log("overseer")[-2000:]
-                time.sleep(1.0)
-                alone = [round_trip(5.0) for _ in range(20)]
-                flooded = []
-                for i in range(tries):
-                    flood(forger, run, forged, ids, prefix=f"forged{i}")
-                    flooded.append(round_trip(30.0))
-                    time.sleep(3.0)
-                sub.undeclare()
-                token.undeclare()
+            deadline = time.monotonic() + 120
+            while round_trip(0.5) is None:  # the overseer is up and the route is there
+                assert time.monotonic() < deadline and c.procs["overseer"].poll() is None, c.log("overseer")[-2000:]
+            time.sleep(1.0)
+            alone = [round_trip(5.0) for _ in range(20)]
+            flooded = []
+            for i in range(tries):
+                flood(forger, run, forged, ids, prefix=f"forged{i}")
+                flooded.append(round_trip(30.0))
+                time.sleep(3.0)
+            sub.undeclare()
+            token.undeclare()
     return {"alone_ms": alone, "flooded_ms": flooded}
 
 
@@ -361,34 +359,33 @@ def publish_stall(out: Path, puts: int = 100, every_s: float = 0.01) -> dict:
     run = "stall"
     key = keys.overseer_command(run, "car-0")
     out_ms: dict = {}
-    with RouterThread() as router:
-        with cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"]) as c:
-            c.start("monitor", "monitor", "--run", run, "--connect", router.endpoint, "--runs-dir", str(out), token=("monitor", "main"))
-            c.join(router.client_options())
-            c.wait_on_bus(["monitor"], timeout=120)
-            with open_session(router.client_options()) as overseer, open_session(router.client_options()) as truck:
-                arrived: dict[int, float] = {}
-                sub = truck.declare_subscriber(key, lambda s: arrived.setdefault(decode_verdict(s.payload.to_bytes())[1].step, time.perf_counter()))
-                time.sleep(1.0)
-                c.procs["monitor"].send_signal(signal.SIGSTOP)
-                try:
-                    junk = bytes(256 * 1024)
-                    for _ in range(400):  # fill the monitor's link: its socket, then the router's queue towards it
-                        put_latest(overseer, keys.actor_camera(run, "flood"), junk)
-                    for name, put in (("safety", put_safety), ("blocking", lambda s, k, p: put_reliable(s, k, p, express=True))):
-                        base = len(out_ms) * puts
-                        puts_ms, sent = [], {}
-                        for i in range(puts):
-                            payload = encode_verdict("car-0", Verdict(0, base + i, False, False, None))
-                            sent[base + i] = t = time.perf_counter()
-                            put(overseer, key, payload)
-                            puts_ms.append(1e3 * (time.perf_counter() - t))
-                            put_latest(overseer, keys.actor_camera(run, "flood"), junk)  # keep it full
-                            time.sleep(every_s)
-                        time.sleep(1.0)
-                        delivered = [1e3 * (arrived[s] - t) for s, t in sent.items() if s in arrived]
-                        out_ms[name] = {"put_ms": puts_ms, "delivered_ms": delivered, "lost": puts - len(delivered)}
-                finally:
-                    c.procs["monitor"].send_signal(signal.SIGCONT)
-                sub.undeclare()
+    with RouterThread() as router, cluster.Cluster(run, out / "logs", command=[sys.executable, "-m", "services.cli"]) as c:
+        c.start("monitor", "monitor", "--run", run, "--connect", router.endpoint, "--runs-dir", str(out), token=("monitor", "main"))
+        c.join(router.client_options())
+        c.wait_on_bus(["monitor"], timeout=120)
+        with open_session(router.client_options()) as overseer, open_session(router.client_options()) as truck:
+            arrived: dict[int, float] = {}
+            sub = truck.declare_subscriber(key, lambda s: arrived.setdefault(decode_verdict(s.payload.to_bytes())[1].step, time.perf_counter()))
+            time.sleep(1.0)
+            c.procs["monitor"].send_signal(signal.SIGSTOP)
+            try:
+                junk = bytes(256 * 1024)
+                for _ in range(400):  # fill the monitor's link: its socket, then the router's queue towards it
+                    put_latest(overseer, keys.actor_camera(run, "flood"), junk)
+                for name, put in (("safety", put_safety), ("blocking", lambda s, k, p: put_reliable(s, k, p, express=True))):
+                    base = len(out_ms) * puts
+                    puts_ms, sent = [], {}
+                    for i in range(puts):
+                        payload = encode_verdict("car-0", Verdict(0, base + i, False, False, None))
+                        sent[base + i] = t = time.perf_counter()
+                        put(overseer, key, payload)
+                        puts_ms.append(1e3 * (time.perf_counter() - t))
+                        put_latest(overseer, keys.actor_camera(run, "flood"), junk)  # keep it full
+                        time.sleep(every_s)
+                    time.sleep(1.0)
+                    delivered = [1e3 * (arrived[s] - t) for s, t in sent.items() if s in arrived]
+                    out_ms[name] = {"put_ms": puts_ms, "delivered_ms": delivered, "lost": puts - len(delivered)}
+            finally:
+                c.procs["monitor"].send_signal(signal.SIGCONT)
+            sub.undeclare()
     return out_ms

@@ -33,9 +33,8 @@ def test_the_overseer_and_the_monitor_stay_bounded_under_100000_states_from_1000
     got = memory_under_flood(ROOT, tmp_path)
     rows = got["rows"]
     growth = {name: max(row[name] for _, row in rows) - rows[0][1][name] for name in ("overseer", "monitor")}
-    print(
-        f"{100_000} states in {got['flood_s']:.1f} s; memory growth: overseer {growth['overseer']:.0f} MB, monitor {growth['monitor']:.0f} MB; recording {got['rrd_mb']:.2f} MB"
-    )
+    grew = f"overseer {growth['overseer']:.0f} MB, monitor {growth['monitor']:.0f} MB"
+    print(f"{100_000} states in {got['flood_s']:.1f} s; memory growth: {grew}; recording {got['rrd_mb']:.2f} MB")
     assert growth["overseer"] < 150 and growth["monitor"] < 150, growth
     assert got["rrd_mb"] < 5, got["rrd_mb"]
     assert got["overseer_kept"] and max(got["overseer_kept"]) <= 256, got["overseer_kept"][-5:]
