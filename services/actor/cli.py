@@ -29,12 +29,13 @@ def actor_command(settings: ActorServiceSettings):
 
 
 def drive(settings: ActorServiceSettings) -> None:
-    """Join the bus and drive until SIGINT/SIGTERM (or the run's end); exit 1 if the vehicle's hardware fails."""
+    """Join the bus and drive until SIGINT/SIGTERM (or the run's end); exit 1 if the vehicle's hardware fails
+    or no overseer answers a state for `LinkSettings.verdict_timeout_s`."""
     from common.logs import setup_logging
     from common.process import stop_on_signals
 
     setup_logging("actor", settings.actor_id)
-    from services.actor.service import ActorService
+    from services.actor.service import ActorService, OverseerSilent
     from services.actor.truck_io import CameraError
 
     log = logging.getLogger("lfi.actor")
@@ -44,6 +45,9 @@ def drive(settings: ActorServiceSettings) -> None:
             ActorService(session, settings).run(stop)
         except (OSError, CameraError) as e:  # the vehicle's hardware: a serial port or a camera that does not open
             log.error("cannot drive %s: %s", settings.vehicle.backend, e)
+            raise typer.Exit(1) from e
+        except OverseerSilent as e:  # the vehicle stands braked; a supervisor (lfi up) starts the actor again
+            log.error("%s; the actor ends (its spool keeps what it cut)", e)
             raise typer.Exit(1) from e
 
 
