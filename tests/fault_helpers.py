@@ -41,7 +41,7 @@ from zenoh_helpers import RouterThread, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 """This checkout: the code the helpers run (pass another tree for a baseline)."""
-WATCHDOG_S = 0.25
+WATCHDOG_S = 0.2
 """The truck's watchdog as deployed (services/actor/truck_settings.py)."""
 CAUSES = ("overseer", "link", "pause")
 """The overseer dies (kill -9), the truck's link drops, the overseer's process pauses (SIGSTOP: alive, silent)."""

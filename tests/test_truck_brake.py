@@ -1,7 +1,7 @@
 """The truck brakes within 300 ms of its overseer falling silent, whatever the cause, and a slow subscriber is no cause.
 
 A real truck-backend actor (its servo controller a pseudo-terminal, its camera a replay,
-watchdog 0.25 s as deployed) drives a demonstration under the simulated overseer
+watchdog 0.2 s as deployed) drives a demonstration under the simulated overseer
 (`fault_helpers.BrakeBench`). Each trial times the first brake line after one fault:
 the overseer killed (its liveliness token goes: the truck brakes at once), the truck's
 link dropped without a word (the watchdog: heartbeats stop), the overseer paused

@@ -223,9 +223,10 @@ class TruckSettings(_Table, frozen=True):
     motion: MotionSettings = msgspec.field(default_factory=MotionSettings)
     control_hz: float = 5.0
     """Control steps per second."""
-    watchdog_s: float = 0.25
+    watchdog_s: float = 0.2
     """With no overseer verdict or heartbeat for this long the truck brakes, s. The overseer heartbeats a truck
-    every 0.05 s between control steps, so this can be shorter than a control step: 0.25 s brakes within 0.3 s."""
+    every 0.05 s between control steps, so this can be shorter than a control step: 0.2 s brakes within 0.3 s
+    even on a busy computer."""
     episode_seconds: float = 120.0
     """An episode ends ("time_limit") after this much wall time, s."""
     frame_size: int = 84

@@ -535,7 +535,7 @@ def test_time_limit_ends_the_episode_braked(pty, recording):
 
 def test_example_settings_load():
     s = load_truck_settings(EXAMPLE)
-    assert s.serial.protocol == "maestro" and s.cameras[0].kind == "opencv" and s.watchdog_s == 0.25
+    assert s.serial.protocol == "maestro" and s.cameras[0].kind == "opencv" and s.watchdog_s == 0.2
     assert s.control_hz == 5.0 and s.frame_size == 84 and s.frame_stack == 4
 
 
