@@ -38,9 +38,14 @@ RECORDING = "monitor.rrd"
 class Startable(Protocol):
     """What the supervisor needs of a planned service (`services.lab.up.Planned`)."""
 
-    name: str
-    args: tuple[str, ...]
-    token: tuple[str, str] | None
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def args(self) -> tuple[str, ...]: ...
+
+    @property
+    def token(self) -> tuple[str, str] | None: ...
 
 
 class CrashLoop(ServiceDied):

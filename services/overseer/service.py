@@ -38,6 +38,7 @@ import logging
 import math
 import threading
 import time
+from typing import cast
 
 import zenoh
 
@@ -130,7 +131,7 @@ class OverseerService:
             while not stop.is_set():
                 item = self.inbox.take(timeout=wait)
                 if item is not None:
-                    self.handle(item[1])
+                    self.handle(cast(zenoh.Sample, item[1]))
                 self.overseer.idle()  # also while only other actors' states arrive: a window must keep answering
                 now = time.monotonic()
                 self._follow_liveliness(now)
@@ -247,6 +248,6 @@ class OverseerService:
 def _watchdog_s(state: StateMessage) -> float | None:
     """The watchdog time a vehicle says it has (``extra["watchdog_s"]``), if it is a sane one."""
     value = state.extra.get("watchdog_s")
-    if type(value) not in (int, float) or not math.isfinite(value) or value <= 0:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
         return None
     return float(value)
