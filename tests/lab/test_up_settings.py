@@ -45,8 +45,12 @@ def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
     assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
-    assert learner.keys() - experiment.keys() == {"schedule", "min-actors", "phase-timeout", "publish-every", "connect", "listen", "zenoh-mode", "zenoh-config"}
-    assert up.keys() - experiment.keys() == {"actors", "schedule", "phase-timeout", "publish-every", "port", "viewer", "connect", "id-prefix"}
+    assert learner.keys() - experiment.keys() == {
+        "schedule", "min-actors", "phase-timeout", "phase-attempts", "publish-every", "connect", "listen", "zenoh-mode", "zenoh-config",
+    }  # fmt: skip
+    assert up.keys() - experiment.keys() == {
+        "actors", "schedule", "phase-timeout", "phase-attempts", "publish-every", "port", "viewer", "connect", "id-prefix", "restarts", "restart-window",
+    }  # fmt: skip
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 
