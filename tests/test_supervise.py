@@ -104,6 +104,16 @@ def test_what_is_no_crash_is_not_restarted_and_the_monitor_keeps_its_recording(t
             assert f"its recording so far is {run_dir / f'monitor-{n}.rrd'}" in said[-1]
             ended(c, "monitor")
     assert [(run_dir / f"monitor-{n}.rrd").read_bytes() for n in (1, 2)] == [b"recording 1", b"recording 2"]
+    # A monitor that had started a live viewer: the new one feeds it, not a second one on the same port.
+    viewer = {"monitor": Planned("monitor", ("monitor", "--viewer", "serve", "--runs-dir", "runs"), ("monitor", "main"))}
+    with Cluster("r1", tmp_path / "logs-viewer", command=exits_with(1)) as c:
+        sup = Supervisor(c, viewer, restarts=3, window_s=60.0, say=said.append)
+        c.start("monitor", "monitor")
+        sup.restart("monitor", ended(c, "monitor"))
+        ended(c, "monitor")
+        args = c.log("monitor").splitlines()[-1]
+    assert args == "args ['monitor', '--viewer', 'connect', '--viewer-url', 'rerun+http://127.0.0.1:9876/proxy', '--runs-dir', 'runs']"
+    assert "feeding the live viewer still at rerun+http://127.0.0.1:9876/proxy" in said[-1]
 
 
 class Up:

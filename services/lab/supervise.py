@@ -8,7 +8,8 @@ overseer answers states sent again, the learner is started with ``--resume`` (it
 checkpoint, its data set and its metrics file on disk), an actor takes up its spool
 (what it had cut but not had acknowledged is sent again, and stored once), and a
 restarted monitor writes a new recording beside the old one (``monitor-<n>.rrd``, then
-``monitor.rrd`` again: open them together with ``rerun runs/<run>/*.rrd``). Another exit
+``monitor.rrd`` again: open them together with ``rerun runs/<run>/*.rrd``) and feeds the
+live viewer the dead one had started, if any (it outlives its monitor). Another exit
 status is no crash (2: bad settings; 3, `common.process.EXIT_GAVE_UP`: the learner gave
 up waiting for reports) and ends the run, as does a crash loop: more than ``restarts``
 restarts of one service within ``window_s``::
@@ -28,6 +29,7 @@ from typing import Protocol
 
 from common.process import EXIT_GAVE_UP
 from services.lab.cluster import Cluster, ServiceDied, describe_exit
+from services.monitor.settings import DEFAULT_GRPC_PORT
 
 CRASHED = 1
 """The exit status of an uncaught error: a crash, restarted."""
@@ -112,6 +114,8 @@ class Supervisor:
             how = " with --resume"
         if name == "monitor":
             how = self._set_recording_aside()
+            args, fed = _feed_the_live_viewer(args)
+            how += fed
         proc = self.cluster.start(name, *args, token=planned.token, stop_last=planned.token is None)
         self.say(
             f"{name} {describe_exit(returncode)}; restarted it{how} (pid {proc.pid}; restart {len(recent)} of {self.restarts} "
@@ -128,3 +132,15 @@ class Supervisor:
         aside = self.run_dir / f"monitor-{n}.rrd"
         (self.run_dir / RECORDING).rename(aside)
         return f" (its recording so far is {aside})"
+
+
+def _feed_the_live_viewer(args: list[str]) -> tuple[list[str], str]:
+    """A monitor that had started a live viewer (``--viewer spawn|serve``) left it running when it died: the new
+    monitor connects to that one (``--viewer connect``) rather than fail to start a second on the same port."""
+    if "--viewer" not in args:
+        return args, ""
+    i = args.index("--viewer")
+    if args[i + 1] not in ("spawn", "serve"):
+        return args, ""
+    url = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
+    return [*args[:i], "--viewer", "connect", "--viewer-url", url, *args[i + 2 :]], f" (feeding the live viewer still at {url})"
