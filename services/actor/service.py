@@ -5,7 +5,9 @@ The pure `Actor` loop drives; this module connects it to the bus:
 - `BusOverseerLink` publishes each step's state on ``actor/<id>/state`` and waits for
   the verdict for that very step on ``overseer/<id>/command`` (lockstep: simulators
   only step once the overseer has spoken; with no overseer alive the car does not
-  drive, and says so).
+  drive, and says so). A state whose verdict does not come is sent again, with a
+  doubling wait, so a message lost while a router or the overseer restarts costs
+  seconds; after `LinkSettings.verdict_timeout_s` the actor ends (`OverseerSilent`).
 - `WeightSubscriber` (Acme's variable client) keeps the newest weights that arrived on
   ``learner/weights`` and asks the learner's queryable for the latest at start, so a
   late or restarted actor drives the current policy; `update(policy)` swaps them in
@@ -16,6 +18,10 @@ The pure `Actor` loop drives; this module connects it to the bus:
   demonstrations, or version i under oversight), for how long, with which collection
   mode. In the sync schedule the actor drives each phase once and waits for the next;
   in the async schedule it keeps driving, swapping in weights as they come.
+- An e-stop on ``actor/<id>/estop`` (a query from `lfi estop`, or a put) brakes the
+  vehicle and ends the actor; a query is answered with an acknowledgement after the
+  brake. When the last overseer's liveliness token goes, a vehicle with a watchdog
+  brakes at once (`Vehicle.fault`) rather than wait out its watchdog.
 - `PhaseProgress` puts the phase's progress (steps, steps/s, takeovers, at the end the
   verdict round trip) on ``actor/<id>/metrics`` for `lfi up`, `lfi bench` and the monitor.
 
