@@ -6,7 +6,9 @@ A service builds the keys it publishes or declares on with the functions below
 helpers (``all_actor_states(run)``). Run names, roles and ids become single key
 chunks, so every function checks them with `validate_name` and raises `KeyNameError`
 for a name that would change the key's shape (a ``/``), widen a subscription (``*``,
-``$``), open a selector (``?``, ``#``) or not survive a log line (whitespace)::
+``$``), open a selector (``?``, ``#``), not survive a log line (whitespace) or, as a
+folder, leave its parent (``.``, ``..``); every command that takes a run or sweep name
+checks it with this same function, in its settings or on its argument::
 
     session.put(keys.actor_state(run, actor_id), encode_state(...))
     sub = session.declare_subscriber(keys.all_actor_states(run), FifoChannel(256))
@@ -33,9 +35,14 @@ class KeyNameError(ValueError):
 
 
 def validate_name(s: str, what: str = "name") -> str:
-    """Return ``s`` if it is a safe key chunk: 1..128 characters, none of ``/ * $ ? #``, whitespace or control characters, not starting with ``@``."""
+    """Return ``s`` if it is a safe key chunk: 1..128 characters, none of ``/ * $ ? #``, whitespace or control characters, not starting with ``@``.
+
+    Nor ``.`` or ``..``: names are folders too (``runs/<run>``, a spool's ``<actor>``),
+    and those two would name the folder above, or the one holding every run."""
     if type(s) is not str:
         raise KeyNameError(f"{what}: expected a string, got {type(s).__name__}")
+    if s in (".", ".."):
+        raise KeyNameError(f"{what} {s!r} is not a name: as a folder it is {'this one' if s == '.' else 'the one above'}")
     if not _NAME_RE.fullmatch(s):
         raise KeyNameError(f"{what} {s[:40]!r} is not 1..{MAX_NAME_CHARS} characters without / * $ ? # @-prefix, spaces or control characters")
     return s
@@ -83,9 +90,12 @@ def overseer_command(run: str, actor_id: str) -> str:
     return f"{_root(run)}/overseer/{validate_name(actor_id, 'actor id')}/command"
 
 
-def learner_ingest(run: str) -> str:
-    """``lfi/<run>/learner/ingest``: segments go here as query payloads; the reply is the ack."""
-    return f"{_root(run)}/learner/ingest"
+def learner_ingest(run: str, actor_id: str) -> str:
+    """``lfi/<run>/learner/ingest/<id>``: actor ``<id>``'s segments go here as query payloads; the reply is the ack.
+
+    The sender is in the key so that access control can bind it to the actor's
+    credentials, and the learner refuses a segment whose payload names another actor."""
+    return f"{_root(run)}/learner/ingest/{validate_name(actor_id, 'actor id')}"
 
 
 def learner_weights(run: str) -> str:
@@ -141,6 +151,11 @@ def all_overseer_commands(run: str) -> str:
     return f"{_root(run)}/overseer/*/command"
 
 
+def all_learner_ingest(run: str) -> str:
+    """``lfi/<run>/learner/ingest/*``: the learner's queryable, for every actor's segments."""
+    return f"{_root(run)}/learner/ingest/*"
+
+
 def all_alive(run: str) -> str:
     """``lfi/<run>/alive/**``."""
     return f"{_root(run)}/alive/**"
@@ -161,6 +176,14 @@ def parse_alive(run: str, key: str) -> tuple[str, str]:
     if len(parts) != 2:
         raise KeyNameError(f"{key!r} is not a liveliness key {prefix}<role>/<id>")
     return validate_name(parts[0], "role"), validate_name(parts[1], "id")
+
+
+def parse_learner_ingest(run: str, key: str) -> str:
+    """The actor id of an ``lfi/<run>/learner/ingest/<id>`` key; KeyNameError for any other key."""
+    prefix = f"{_root(run)}/learner/ingest/"
+    if not key.startswith(prefix):
+        raise KeyNameError(f"{key!r} is not an ingest key {prefix}<id>")
+    return validate_name(key[len(prefix) :], "actor id")
 
 
 def parse_actor_state(run: str, key: str) -> str:

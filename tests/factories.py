@@ -2,17 +2,18 @@
 
 Imported as ``factories`` (tests/conftest.py's folder is on sys.path)."""
 
+import os
+
 import numpy as np
 
-from common import codec
 from common.segment import Segment
 from services.learner.dataset import HEADER, LOG_NAME
 
 STACK, H, W = 3, 6, 5
 
 
-def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, int] = (H, W)) -> Segment:
-    """Segment i of actor "car-<i % 3>"; frames random, so any frame mix-up shows."""
+def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, int] = (H, W), actor: str | None = None) -> Segment:
+    """Segment i of actor "car-<i % 3>" (or ``actor``); frames random, so any frame mix-up shows."""
     rng = np.random.default_rng(i if seed is None else seed)
     if labelled is None:
         labelled = rng.random(n) < 0.5
@@ -20,9 +21,10 @@ def make_segment(i: int, n: int = 10, labelled=None, seed=None, hw: tuple[int, i
     labelled = np.asarray(labelled, dtype=bool)
     n = len(labelled)
     episode, first = i // 7, 50 * i
+    actor = f"car-{i % 3}" if actor is None else actor
     return Segment(
-        segment_id=f"car-{i % 3}/{episode}/{first}",
-        actor_id=f"car-{i % 3}",
+        segment_id=f"{actor}/{episode}/{first}",
+        actor_id=actor,
         episode=episode,
         mode="lbb",
         stack=STACK,
@@ -91,16 +93,10 @@ def log_records(dataset_dir) -> int:
     return len(record_offsets(dataset_dir / LOG_NAME)) - 1
 
 
-def reencode(kind: str, obj) -> bytes:
-    """Encode a decoded message of `kind` again, through the codec's encoder for that kind."""
-    if kind == "state":
-        return codec.encode_state(obj.actor_id, obj.episode, obj.features, obj.extra, policy_version=obj.policy_version, driver=obj.driver)
-    if kind == "verdict":
-        return codec.encode_verdict(*obj)
-    if kind == "ack":
-        return codec.encode_ack(obj.segment_id, obj.stored, obj.duplicate, obj.reason)
-    if kind == "metrics":
-        return codec.encode_metrics(obj.role, obj.id, obj.values)
-    if kind == "weights":
-        return codec.encode_weights(obj.payload, obj.policy, obj.fingerprint)
-    return getattr(codec, f"encode_{kind}")(obj)
+def fill_disk(path, leave: int):
+    """Fill the file system of `path` (a `small_disk`) with a ballast file until about `leave` bytes are free; returns the ballast (delete it to free them)."""
+    ballast = path / "ballast"
+    st = os.statvfs(path)
+    with open(ballast, "wb") as f:
+        f.write(bytes(max(st.f_bavail * st.f_frsize - leave, 0)))
+    return ballast

@@ -8,10 +8,12 @@ The pure `Actor` loop drives; this module connects it to the bus:
   drive, and says so). A state whose verdict does not come is sent again, with a
   doubling wait, so a message lost while a router or the overseer restarts costs
   seconds; after `LinkSettings.verdict_timeout_s` the actor ends (`OverseerSilent`).
-- `WeightSubscriber` (Acme's variable client) keeps the newest weights that arrived on
-  ``learner/weights`` and asks the learner's queryable for the latest at start, so a
-  late or restarted actor drives the current policy; `update(policy)` swaps them in
-  between steps, never inside one, and refuses weights that do not fit the model.
+- `WeightSubscriber` (Acme's variable client, services/actor/weight_subscriber.py) keeps
+  the newest weights that arrived on ``learner/weights`` and asks the learner's
+  queryable for the latest at start, so a late or restarted actor drives the current
+  policy; `update(policy)` swaps them in between steps, never inside one, and refuses
+  weights not signed by the run's key (``--weights-key``), too far ahead, or that do
+  not fit the model.
 - `SegmentShipper` spools every segment to disk and delivers it to the learner until
   acknowledged; a phase's report goes out only once its segments are all acknowledged.
 - `ScheduleFollower` reads ``learner/schedule``: which phase to drive (the experts'
@@ -42,6 +44,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.backends import backend_kind
 from common.bus import STATE_PRIORITY, AliveEvent, declare_alive, put_latest, put_reliable, watch_alive
 from common.codec import (
     CameraMessage,
@@ -53,7 +56,6 @@ from common.codec import (
     decode_estop,
     decode_schedule,
     decode_verdict,
-    decode_weights,
     encode_ack,
     encode_camera,
     encode_report,
@@ -63,8 +65,9 @@ from common.codec import (
 from common.collection import BacktrackSettings
 from common.driving import Features, Verdict
 from common.models import ModelSettings
+from common.oversight import overseer_profile
 from common.seeding import demonstration_seed, iteration_seed
-from common.weights import WeightsError
+from common.signing import public_key_path
 from services.actor.actor import Actor
 from services.actor.backends import backend_info, make_vehicle
 from services.actor.backtracker import Backtracker
@@ -73,6 +76,8 @@ from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.progress import PhaseProgress
 from services.actor.settings import ActorServiceSettings, LinkSettings
 from services.actor.shipper import SegmentShipper
+from services.actor.steering_limit import policy_steering_limit
+from services.actor.weight_subscriber import WeightSubscriber
 
 log = logging.getLogger(__name__)
 
@@ -222,63 +227,6 @@ class BusOverseerLink:
         self._subscriber.undeclare()
 
 
-class WeightSubscriber:
-    """Keeps the newest weights that arrived; `update` swaps them into a policy between steps."""
-
-    def __init__(self, session: zenoh.Session, run: str, policy_kind: str):
-        self.session, self.key, self.policy_kind = session, keys.learner_weights(run), policy_kind
-        self._lock = threading.Lock()
-        self._pending: bytes | None = None
-        self.refused = 0
-        self.on_refused = None
-        """Called with the reason when weights are refused (`Vehicle.fault`: a real truck brakes)."""
-        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        with self._lock:  # only the newest matters: a ring of one
-            self._pending = sample.payload.to_bytes()
-
-    def fetch_latest(self, timeout: float = 2.0) -> bool:
-        """Ask the learner for the current weights (late joiners); True if an answer came."""
-        got = False
-        for reply in self.session.get(self.key, timeout=timeout):
-            if reply.ok is not None:
-                self._on_sample(reply.ok)
-                got = True
-        return got
-
-    def update(self, policy: LearnedPolicy) -> bool:
-        """Load the pending weights if they are newer; True if the policy changed."""
-        with self._lock:
-            data, self._pending = self._pending, None
-        if data is None:
-            return False
-        try:
-            msg = decode_weights(data)
-            if msg.policy != self.policy_kind:
-                raise WeightsError(f"weights are for a {msg.policy} policy, this actor drives {self.policy_kind}")
-            if msg.fingerprint != policy.fingerprint:
-                # Refused whole, before a tensor is looked at: the learner trains another architecture.
-                raise WeightsError(
-                    f"weights are for another architecture (fingerprint {msg.fingerprint[:12]}, this actor's model {policy.fingerprint[:12]}): "
-                    "the learner's and this actor's model settings differ"
-                )
-            if msg.version <= policy.version:
-                return False
-            policy.update(msg.payload)
-        except (CodecError, WeightsError) as e:
-            self.refused += 1
-            log.error("refused weights: %s; driving on with version %d", e, policy.version)
-            if self.on_refused is not None:
-                self.on_refused(f"weights refused: {e}")
-            return False
-        log.info("now driving version %d", policy.version)
-        return True
-
-    def close(self) -> None:
-        self._subscriber.undeclare()
-
-
 class Telemetry:
     """What the actor shows the monitor beyond its states.
 
@@ -410,6 +358,8 @@ class ActorService:
         s = settings
         keys.validate_name(s.actor_id, "actor id")
         self.info = backend_info(s.vehicle)
+        self.assumed_jerk_mps3 = overseer_profile(backend_kind(s.vehicle.backend).overseer_profile).danger.policy_jerk_mps3
+        """What the overseer of this backend's scale assumes of the policy's steering (the actor holds it to that)."""
         self.model_settings = ModelSettings(
             policy=s.policy,
             encoder=s.encoder,
@@ -421,9 +371,10 @@ class ActorService:
         self._token = declare_alive(session, s.run, "actor", s.actor_id)
         self.stop = threading.Event()
         self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.link, realtime=self.info.realtime)
-        self.weights = WeightSubscriber(session, s.run, s.policy)
+        key = Path(s.weights_key) if s.weights_key else public_key_path(Path(s.runs_dir) / s.run)
+        self.weights = WeightSubscriber(session, s.run, s.policy, key_path=key, max_version_jump=s.max_version_jump)
         self.schedule = ScheduleFollower(session, s.run)
-        self.shipper = SegmentShipper(session, s.run, spool)
+        self.shipper = SegmentShipper(session, s.run, spool, actor_id=s.actor_id)
         self.policy = LearnedPolicy(self.model_settings)
         self._reports: dict[tuple[int, str], ReportMessage] = {}
         self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
@@ -497,7 +448,7 @@ class ActorService:
         vehicle = make_vehicle(s.vehicle, seed)
         vehicle.connect()
         self.vehicle = vehicle
-        self.link.on_verdict, self.weights.on_refused = vehicle.heartbeat, vehicle.fault
+        self.link.on_verdict, self.weights.on_refused, self.policy.on_refused = vehicle.heartbeat, vehicle.fault, vehicle.fault
         self.link.watchdog_s = vehicle.watchdog_s
         policy = ZeroPolicy() if demonstrating else self.policy
         self.policy.track_subgoals(schedule.k)
@@ -518,6 +469,9 @@ class ActorService:
             between_steps=None if demonstrating else self._between_steps,
             demonstration=SteeringNoise(s.noise, seed=s.seed) if demonstrating else None,
             silence_s=s.silence_s,
+            steering_limit=policy_steering_limit(
+                overseer_profile(backend_kind(s.vehicle.backend).overseer_profile).danger.policy_jerk_mps3, vehicle.control_hz
+            ),
         )
         log.info("iteration %d: %s for %.1f simulated minutes (seed %d)", schedule.iteration, schedule.phase, schedule.minutes, seed)
         self.link.policy_version = policy.version
@@ -525,7 +479,7 @@ class ActorService:
         try:
             metrics = actor.run(schedule.minutes * 60.0)
         finally:
-            self.link.on_verdict = self.weights.on_refused = None
+            self.link.on_verdict = self.weights.on_refused = self.policy.on_refused = None
             self.vehicle = None
             vehicle.disconnect()
         done = progress.finish(metrics, self.link.round_trips)
@@ -539,10 +493,13 @@ class ActorService:
             done["verdict/rtt_p50_ms"],
             done["verdict/rtt_p99_ms"],
         )
+        said = 0.0
         while not self.shipper.wait_empty(timeout=1.0):
             if self.stop.is_set():
                 raise Stopped
-            log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+            if time.monotonic() - said >= 30.0:  # a learner whose disk is full can take long: no line per second
+                log.info("waiting for the learner to acknowledge %d segments", self.shipper.pending())
+                said = time.monotonic()
         values = {k: v for k, v in metrics.to_dict().items() if k != "kept"}
         report = ReportMessage(actor_id=s.actor_id, iteration=schedule.iteration, phase=schedule.phase, segments=cut, metrics=values)
         self._reports[(schedule.iteration, schedule.phase)] = report
@@ -617,8 +574,8 @@ class ActorService:
         self._token.undeclare()
 
     def _between_steps(self) -> None:
-        if self.weights.update(self.policy):
-            self.link.policy_version = self.policy.version
+        self.weights.update(self.policy)
+        self.link.policy_version = self.policy.version  # also after the policy gave up a version that failed
         # The distance of the step just taken travels with the next step's state.
         subgoals = self.policy.subgoals
         self.link.extra = {} if subgoals is None or subgoals.latest is None else {"subgoal_distance": subgoals.latest}
@@ -628,6 +585,10 @@ class ActorService:
         while True:
             self._between_steps()
             if self.policy.version >= version:
+                break
+            refused = max(self.policy.refused_up_to, self.weights.unconfirmed if self.weights.unconfirmed is not None else -1)
+            if refused >= version:
+                log.warning("weights version %d was refused; driving this phase with version %d", refused, self.policy.version)
                 break
             if self.stop.wait(0.05):
                 raise Stopped

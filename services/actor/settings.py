@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from common import keys
 from common.bus import BusSettings
 from common.collection import NoiseSettings
 from common.model_settings import Encoder
@@ -57,6 +58,12 @@ class ActorServiceSettings:
     """Where <runs-dir>/<run>/spool/<id> (its unacknowledged segments) lives."""
     spool_dir: str | None = field(default=None, metadata=HIDDEN)
     """Where unacknowledged segments wait (default <runs-dir>/<run>/spool/<id>)."""
+    weights_key: str | None = None
+    """The learner's public key, which every weights message must be signed by (default <runs-dir>/<run>/signing/weights.pub;
+    another host's actors get a copy of that file)."""
+    max_version_jump: int = 100
+    """Refuse weights more than this many versions ahead of the ones driving until the learner's next version confirms them
+    (one version per sync iteration, or per publish-every gradient steps in async: no stream of them skips 100 between two steps)."""
     link: LinkSettings = field(default_factory=LinkSettings)
     """How it waits for verdicts: when it says so, when it sends a state again, when it gives up."""
     camera_every_s: float = 0.5
@@ -65,6 +72,12 @@ class ActorServiceSettings:
     """Real time: stop the vehicle when no verdict has come for this long, s."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How this actor joins the bus."""
+
+    def __post_init__(self):
+        keys.validate_name(self.run, "run")  # a key chunk and the folder <runs-dir>/<run>
+        keys.validate_name(self.actor_id, "actor id")  # and the folder of its spool
+        if self.max_version_jump < 1:
+            raise ValueError(f"max_version_jump must be at least 1, got {self.max_version_jump}")
 
 
 @dataclass
@@ -81,5 +94,6 @@ class EstopSettings:
     """How the stop reaches the bus."""
 
     def __post_init__(self):
+        keys.validate_name(self.run, "run")
         if not self.timeout_s > 0:
             raise ValueError(f"--timeout must be > 0, got {self.timeout_s}")

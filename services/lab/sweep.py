@@ -30,7 +30,9 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
+from common import keys
 from common.settings import SettingsError, to_tree
 from services.lab.experiment import check_simulated
 from services.lab.names import SEED, experiment_settings, key, label, setting_at
@@ -146,15 +148,17 @@ def shard(cells: Sequence[Cell], index: int, count: int) -> list[Cell]:
 
 def cell_settings(sweep: str, runs_dir: str, cell: Cell, threads: int) -> ExperimentSettings:
     s = experiment_settings(cell.assignments)
-    s = dataclasses.replace(s, run=f"{sweep}/{cell.name}", runs_dir=runs_dir)
+    # The cell is a run of its own in the sweep's folder: <runs-dir>/<sweep>/<cell>.
+    s = dataclasses.replace(s, run=cell.name, runs_dir=str(Path(runs_dir) / keys.validate_name(sweep, "sweep")))
     return dataclasses.replace(s, learner=dataclasses.replace(s.learner, threads=threads))
 
 
 def identity(settings: ExperimentSettings) -> dict:
-    """What makes a cell this cell: its resolved settings, less the thread count, where it is and
+    """What makes a cell this cell: its resolved settings, less the thread count, the checkpoints kept, where it is and
     how many iterations it runs (a finished cell given more iterations continues, as a resumed run does)."""
     d = json.loads(json.dumps(to_tree(settings.resolved())))  # as cell.json holds it (tuples as lists)
     d["learner"].pop("threads")
+    d["learner"].pop("checkpoints_kept", None)  # what is kept on disk, not what is computed
     d.pop("iterations")
     for name in ("run", "runs_dir"):
         d.pop(name)

@@ -3,10 +3,14 @@
 It owns the run's data set (`SegmentStore` under ``runs/<run>/dataset``) and the
 `Learner`, and answers four keys:
 
-- ``learner/ingest`` (query): a segment; the reply is the acknowledgement, sent after
-  the segment is durable (`IngestServer`); duplicates are acknowledged, stored once.
-- ``learner/weights``: every new version is put here, and a queryable returns the
-  latest (late joiners, restarted actors).
+- ``learner/ingest/<actor>`` (query): a segment; the reply is the acknowledgement, sent
+  after the segment is durable (`IngestServer`); duplicates are acknowledged, stored
+  once; a segment not of the data set's shape, not its sender's, too big or over its
+  sender's quota is refused (services/learner/admission.py), and so is a stored
+  record that does not fit when the data set is opened.
+- ``learner/weights``: every new version is put here, signed with the run's key
+  (``runs/<run>/signing/``, made on the first start and kept on ``--resume``;
+  common/signing.py), and a queryable returns the latest (late joiners, restarted actors).
 - ``learner/schedule``: what the actors drive next, put on every change and returned
   by a queryable.
 - ``learner/report`` (query): an actor's account of a phase, sent once all its
@@ -40,6 +44,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -57,10 +62,13 @@ from common.codec import (
     encode_weights,
     summarize_segment,
 )
+from common.durable import DiskFull, disk_full_at
 from common.metrics import RolloutMetrics
 from common.segment import Segment
 from common.settings import CONFIG_NAME, dump
+from common.signing import WeightsSigner
 from common.weights import fingerprint
+from services.learner.admission import DatasetSpec, IngestQuota
 from services.learner.dataset import SegmentStore
 from services.learner.ingest import IngestServer
 from services.learner.learner import Learner
@@ -90,15 +98,18 @@ class LearnerService:
         if metrics_path.exists() and not resume:
             raise FileExistsError(f"{self.run_dir} already holds a run; resume it or choose another run name")
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        dump(self.settings, self.run_dir / CONFIG_NAME)
+        with disk_full_at(self.run_dir / CONFIG_NAME):
+            dump(self.settings, self.run_dir / CONFIG_NAME)
         self.metrics_path = metrics_path
-        self.store = SegmentStore(self.run_dir / "dataset")
+        self.signer = WeightsSigner.for_run(self.run_dir, self.run_name)
+        spec = DatasetSpec.of(self.s.learner.model, self.settings.ingest)
+        self.store = SegmentStore(self.run_dir / "dataset", admit=spec.check)
         self.learner = Learner(self.s.learner, self.store)
         if resume:
             self.learner.restore(self.run_dir / "checkpoints")
         self.stop = threading.Event()
         self._token = declare_alive(session, self.run_name, "learner", "main")
-        self.ingest = IngestServer(session, self.run_name)
+        self.ingest = IngestServer.for_dataset(session, self.run_name, spec, IngestQuota(self.settings.ingest))
         self._weights_key, self._schedule_key = keys.learner_weights(self.run_name), keys.learner_schedule(self.run_name)
         self._weights_q = session.declare_queryable(self._weights_key, zenoh.handlers.FifoChannel(64), complete=True)
         self._schedule_q = session.declare_queryable(self._schedule_key, zenoh.handlers.FifoChannel(64), complete=True)
@@ -173,7 +184,7 @@ class LearnerService:
 
     def publish_weights(self) -> None:
         payload = self.learner.weights()
-        self.weights_bytes = encode_weights(payload, self.s.policy, fingerprint(self.learner.model))
+        self.weights_bytes = self.signer.sign(encode_weights(payload, self.s.policy, fingerprint(self.learner.model)))
         put_reliable(self.session, self._weights_key, self.weights_bytes)
         log.info("published version %d (%.1f MB)", self.learner.version, len(self.weights_bytes) / 1e6)
 
@@ -220,12 +231,12 @@ class LearnerService:
         lines = read_metrics(self.metrics_path)
         for iteration in range(len(lines), self.s.iterations):
             if self.learner.version < iteration:
-                self.train(self.s.learner.steps_per_iteration)
+                self.train(self.s.learner.round_steps(store_frames(self.learner)))
             start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
             self.lags = []
             reports = self.phase(iteration, "drive", iteration, self.s.minutes_per_iteration, self.s.collect)
             line = self._line(iteration, reports, frames, segments, time.perf_counter() - start)
-            append_metrics(self.metrics_path, line)
+            self.until_room("the metrics line", append_metrics, self.metrics_path, line)
             self._publish_iteration(line)
             lines.append(line)
             log.info("iteration %d: %.1f m without intervention (%d actors)", iteration, line["distance_without_intervention"], line["actors"])
@@ -243,7 +254,7 @@ class LearnerService:
             version = self.learner.version
             reports, self.reports = self.reports, []
             line = self._line(len(lines), reports, frames, segments, time.perf_counter() - start, version=version)
-            append_metrics(self.metrics_path, line)
+            self.until_room("the metrics line", append_metrics, self.metrics_path, line)
             self._publish_iteration(line)
             lines.append(line)
             start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
@@ -310,8 +321,12 @@ class LearnerService:
         log.info("training %d steps on %d frames for version %d", steps, store_frames(self.learner), self.learner.version + 1)
         self.learner.train(steps, between_steps=lambda: self.pump())
         self.learner.publish()
-        self.learner.save(self.run_dir / "checkpoints")
+        self.until_room(f"the checkpoint of version {self.learner.version}", self.learner.save, self.run_dir / "checkpoints")
         self.publish_weights()
+
+    def until_room(self, what: str, write: Callable[..., object], *args) -> None:
+        """`until_room` with this service's wait, answering the bus while it waits."""
+        until_room(what, write, *args, wait_s=self.settings.disk_full_wait_s, pump=lambda: self.pump(timeout=0.05))
 
     def close(self) -> None:
         self.ingest.close()
@@ -359,11 +374,32 @@ class LearnerService:
             "ingest/stored": c.stored,
             "ingest/duplicates": c.duplicates,
             "ingest/rejected": c.rejected,
+            "ingest/over_quota": c.over_quota,
+            "ingest/mismatched": c.mismatched,
             "actors/alive": len(self.actors),
             **{f"losses/{k}": v for k, v in self.learner.last_terms.items()},
             **{f"lag/{k}": v for k, v in _lag_stats(self.lags).items()},
         }
         put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
+
+
+def until_room(what: str, write: Callable[..., object], *args, wait_s: float, pump: Callable[[], None]) -> None:
+    """Run `write(*args)`; while it finds the disk full, say so once and pause, calling `pump` meanwhile, before each new try."""
+    said = False
+    while True:
+        try:
+            write(*args)
+        except DiskFull as e:
+            if not said:
+                log.error("%s: the run pauses until there is room (%s is tried again every %.0f s; actors keep their segments)", e, what, wait_s)
+                said = True
+            pause = time.monotonic() + wait_s
+            while time.monotonic() < pause:
+                pump()
+            continue
+        if said:
+            log.info("there is room again: %s is written; the run goes on", what)
+        return
 
 
 def _answer_latest(queryable, data: bytes | None) -> None:

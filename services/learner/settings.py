@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +86,10 @@ class LearnerSettings:
     """Gradient steps of iteration 0 (behaviour cloning on the demonstrations)."""
     steps_per_iteration: int = field(default=250, metadata=flag("train-steps"))
     """Gradient steps after each later iteration's data joins the set."""
+    train_epochs: float = 0.0
+    """When above 0, each later round trains this many passes over the labelled frames
+    (batches of `batch_size`) if that is more than `train-steps`, so the training grows with
+    the data set; 0 keeps the fixed `train-steps` whatever the data size."""
     augment_pad: int = 4
     """Random-shift augmentation, pixels (0 turns it off)."""
     negatives: NegativeSampling = NegativeSampling.NEAR
@@ -100,14 +105,20 @@ class LearnerSettings:
     """fp32, or bf16 (autocast; weights stay float32); auto: bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs)."""
     prefetch: int = 2
     """Batches prepared ahead in a background thread while one trains (0: none, draw in the training loop)."""
+    checkpoints_kept: int = 3
+    """Checkpoints kept in <run>/checkpoints, the newest (each holds the model and Adam's moments: ~20 MB for the small encoder)."""
     model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout"))
     """The network; its shape follows the policy, the backend's commands and the world's frames."""
 
+    def round_steps(self, labelled_frames: int) -> int:
+        """Gradient steps of a round after iteration 0 on a data set of `labelled_frames`."""
+        return max(self.steps_per_iteration, math.ceil(self.train_epochs * labelled_frames / self.batch_size))
+
     def __post_init__(self):
-        if self.batch_size < 1 or self.threads < 1:
-            raise ValueError(f"batch_size and threads must be at least 1, got {self.batch_size} and {self.threads}")
-        if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch) < 0:
-            raise ValueError("bc_steps, steps_per_iteration (train steps), augment_pad and prefetch cannot be negative")
+        if self.batch_size < 1 or self.threads < 1 or self.checkpoints_kept < 1:
+            raise ValueError(f"batch_size, threads and checkpoints_kept must be at least 1, got {self.batch_size}, {self.threads} and {self.checkpoints_kept}")
+        if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch, self.train_epochs) < 0:
+            raise ValueError("bc_steps, steps_per_iteration (train steps), train_epochs, augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
 
@@ -161,6 +172,8 @@ class ExperimentSettings:
     """Steering noise of the demonstrations (a config file's)."""
 
     def __post_init__(self):
+        if self.run is not None:
+            keys.validate_name(self.run, "run")  # the folder <runs-dir>/<run>; on the bus, the key space lfi/<run>
         if self.iterations < 1:
             raise ValueError(f"iterations must be at least 1, got {self.iterations}")
         for name in ("minutes_per_iteration", "bc_minutes"):
@@ -199,6 +212,25 @@ class ExperimentSettings:
         return Path(self.runs_dir) / str(self.run)
 
 
+@dataclass
+class IngestSettings:
+    """What the learner admits into its data set, per segment and per actor (services/learner/admission.py)."""
+
+    max_segment_steps: int = 3000
+    """Longest segment taken, steps (a segment never spans episodes, 600 steps at the default 120 s and 5 Hz); with the
+    data set's frame shape it sets the byte cap a segment is refused by before it is parsed (21 MB for 84x84 frames)."""
+    quota_window_s: float = 60.0
+    """The window each actor's quota counts over, s."""
+    quota_segments: int = 1000
+    """Segments one actor may send per window (re-sends included); past it the actor is told to retry later."""
+    quota_mb: float = 512.0
+    """Megabytes one actor may send per window (the fastest simulator here, demonstrating, sends about 170)."""
+
+    def __post_init__(self):
+        if self.max_segment_steps < 1 or self.quota_segments < 1 or not (self.quota_window_s > 0 and self.quota_mb > 0):
+            raise ValueError(f"ingest settings must be positive: {self}")
+
+
 class Schedule(enum.StrEnum):
     """How the learner paces the actors."""
 
@@ -227,14 +259,18 @@ class LearnerServiceSettings:
     """Phase timeouts in a row with no report at all before the learner gives up (exit status 3; --resume continues)."""
     publish_every: int = 200
     """async: gradient steps between published versions."""
+    disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))
+    """While the disk is full the run pauses: a checkpoint or metrics line is tried again this often, s (ingest answers "disk full" meanwhile)."""
+    ingest: IngestSettings = field(default_factory=IngestSettings, metadata=panel("Ingest"))
+    """What the learner admits: the longest segment and each actor's quota."""
     bus: BusSettings = field(default_factory=BusSettings)
     """How the learner joins the bus."""
 
     def __post_init__(self):
         if self.experiment.run is not None:
             keys.validate_name(self.experiment.run, "run")  # the bus's key space lfi/<run>
-        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or self.phase_attempts < 1:
-            raise ValueError("min_actors must be >= 0, publish_every >= 1, phase_timeout_s positive and phase_attempts >= 1")
+        if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or not self.disk_full_wait_s > 0 or self.phase_attempts < 1:
+            raise ValueError("min_actors must be >= 0, publish_every >= 1, phase_timeout_s and disk_full_wait_s positive and phase_attempts >= 1")
 
     def rebase(self, base: LearnerServiceSettings | None = None) -> LearnerServiceSettings:
         """The defaults for the experiment's backend (its overseer profile, as `ExperimentSettings.rebase`)."""
@@ -253,3 +289,11 @@ def resolves(settings: ExperimentSettings | LearnerServiceSettings, _chosen: fro
     resolved = settings.resolved()
     learner = resolved.learner if isinstance(resolved, ExperimentSettings) else resolved.experiment.learner
     check_available(learner.device, learner.precision)
+
+
+@dataclass
+class DatasetCheckSettings:
+    """Where `lfi dataset check` and `lfi dataset repair` find a run's store."""
+
+    runs_dir: str = "runs"
+    """Where runs are written: the store is <runs-dir>/<run>/dataset, its checkpoints <runs-dir>/<run>/checkpoints."""

@@ -75,13 +75,14 @@ class OverseerServiceSettings:
     bus: BusSettings = field(default_factory=BusSettings)
     """How this overseer joins the bus."""
 
+    def __post_init__(self):
+        keys.validate_name(self.run, "run")
+        if not self.heartbeat_s > 0:
+            raise ValueError(f"heartbeat_s must be > 0, got {self.heartbeat_s}")
+
     def rebase(self) -> OverseerServiceSettings:
         """The defaults for this profile: its simulated overseer."""
         return OverseerServiceSettings(profile=self.profile, simulated=overseer_profile(self.profile))
-
-    def __post_init__(self):
-        if not self.heartbeat_s > 0:
-            raise ValueError(f"heartbeat_s must be > 0, got {self.heartbeat_s}")
 
     @property
     def ident(self) -> str:

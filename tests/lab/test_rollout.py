@@ -37,10 +37,12 @@ def test_nothing_gets_past_the_default_overseer(scenario):
     assert m.takeover_steps < m.kept["lbb"] <= m.steps
 
 
-def test_a_slow_overseer_lets_failures_through_and_intervenes_less():
+def test_a_slow_overseer_lets_failures_through_though_it_steps_in_longer():
+    # p_c looks as far ahead as the delay reaches, so a slower overseer keeps control longer;
+    # a bend it cannot see coming still outruns a 1.6 s reaction.
     fast, slow = run("racetrack", "zero", 0.5, 1.0), run("racetrack", "zero", 1.5, 1.0)
     assert fast.departures == 0 and slow.departures > 0
-    assert slow.takeover_steps < fast.takeover_steps
+    assert slow.takeover_steps > fast.takeover_steps
 
 
 def test_a_wandering_driver_gets_many_takeovers_and_lbb_keeps_their_windows():
@@ -111,7 +113,7 @@ def test_rollout_file_then_flags_and_the_backends_profile(tmp_path, monkeypatch)
     s, truck = got[1], overseer_profile("truck")
     assert (s.backend, s.truck_scenario, s.minutes, s.world.seed, s.world.scenario) == ("truck-sim", "cross", 0.5, 4, "racetrack")
     assert (s.backtrack.m, s.backtrack.k, s.overseer.delay.jitter, s.overseer.danger.min_gap_m) == (3, 2, 0.1, 1.0)
-    assert (s.overseer.danger.horizon_s, s.overseer.danger.side_margin_m, s.overseer.handback_clearance_m) == (1.5, 0.2, 0.6)  # the truck profile
+    assert (s.overseer.danger.min_policy_s, s.overseer.danger.side_margin_m, s.overseer.handback_clearance_m) == (1.5, 0.2, 0.6)  # the truck profile
     assert s.overseer.expert == truck.expert
 
 
@@ -142,3 +144,12 @@ def test_a_short_sweep_drives_once_per_delay():
     rows = [json.loads(line) for line in result.stdout.splitlines()]
     assert [r["delay_s"] for r in rows] == [0.0, 1.5]
     assert all(r["sim_time"] == pytest.approx(3.0) and r["kept"]["demo"] == r["steps"] == 15 for r in rows)
+
+
+@pytest.mark.parametrize("scenario", ["racetrack", "highway"])
+def test_the_clean_expert_is_rarely_taken_over_and_never_fails(scenario):
+    # the overseer's own expert driving: a takeover is a false alarm; a scripted poor driver gets many more
+    expert, poor = run(scenario, "expert", delay=0.5, minutes=1.0), run(scenario, "random", delay=0.5, minutes=1.0)
+    assert expert.crashes + expert.departures == 0
+    assert expert.takeovers <= 4 and expert.takeover_steps < 0.15 * expert.steps
+    assert poor.takeover_steps > 3 * max(expert.takeover_steps, 1)

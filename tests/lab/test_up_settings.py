@@ -19,7 +19,7 @@ UP_SH_DEFAULTS = {
     "backend": "highway", "truck-scenario": "mixed", "scenario": "highway", "traffic": None, "delay": 0.5, "jitter": 0.0,
     "m": 5, "m-post": None, "batch-size": 64, "lr": 3e-4, "bc-steps": 400, "train-steps": 250, "augment-pad": 4, "threads": 2,
     "dropout": 0.5, "runs-dir": "runs", "negatives": "near", "policy-hz": 5.0, "loss-log-every": 25, "record-steps": True,
-    "device": "auto", "precision": "auto", "prefetch": 2, "encoder": "small",
+    "device": "auto", "precision": "auto", "prefetch": 2, "encoder": "small", "checkpoints-kept": 3,
 }  # fmt: skip
 ONE_PROCESS_ONLY = {"loss-log-every", "record-steps", "policy-hz"}
 """Options of lfi experiment that the learner on the bus has no use for (the actors' step rate is their own): file settings there."""
@@ -40,17 +40,17 @@ def defaults(cls) -> dict:
 def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     experiment, learner, up = defaults(ExperimentSettings), defaults(LearnerServiceSettings), defaults(UpSettings)
     assert {k: experiment[k] for k in UP_SH_DEFAULTS} == UP_SH_DEFAULTS
-    assert len(experiment) == 32 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
+    assert len(experiment) == 33 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
     shared = experiment.keys() - {"run"} - ONE_PROCESS_ONLY
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
     assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
-    assert learner.keys() - experiment.keys() == {
-        "schedule", "min-actors", "phase-timeout", "phase-attempts", "publish-every", "connect", "listen", "zenoh-mode", "zenoh-config",
-    }  # fmt: skip
-    assert up.keys() - experiment.keys() == {
-        "actors", "schedule", "phase-timeout", "phase-attempts", "publish-every", "port", "viewer", "connect", "id-prefix", "restarts", "restart-window",
-    }  # fmt: skip
+    ingest = {"max-segment-steps", "quota-window-s", "quota-segments", "quota-mb"}
+    bus = {"connect", "listen", "zenoh-mode", "zenoh-config"}
+    learner_own = {"schedule", "min-actors", "phase-timeout", "phase-attempts", "publish-every", "disk-full-wait"}
+    assert learner.keys() - experiment.keys() == learner_own | bus | ingest
+    launcher = {"actors", "port", "viewer", "connect", "id-prefix", "weights-key", "restarts", "restart-window"}
+    assert up.keys() - experiment.keys() == {"schedule", "phase-timeout", "phase-attempts", "publish-every", "disk-full-wait"} | launcher | ingest
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 
