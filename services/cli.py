@@ -11,8 +11,10 @@ from common.options import settings_command
 from services.actor.cli import actor_command, estop_command
 from services.lab.bench import bench_command
 from services.lab.cli import experiment_command, rollout_command
-from services.lab.fuzz import fuzz_command
+from services.lab.credentials import CredentialsSettings, credentials_command
+from services.lab.fuzz_cli import fuzz_command
 from services.lab.sweep_cli import report_command, sweep_command
+from services.lab.two_hosts import TwoHostSettings, two_hosts_command
 from services.lab.up import UpSettings, up_command
 from services.learner.cli import dataset_app, export_command, learner_command
 from services.monitor.cli import monitor_command
@@ -37,6 +39,8 @@ app.command("monitor")(monitor_command)
 app.command("bench")(bench_command)
 app.command("fuzz")(fuzz_command)
 app.command("up")(settings_command(UpSettings)(up_command))
+app.command("credentials")(settings_command(CredentialsSettings, config=False)(credentials_command))
+app.command("two-hosts")(settings_command(TwoHostSettings, config=False)(two_hosts_command))
 app.command("export")(export_command)
 app.add_typer(dataset_app, name="dataset")
 
@@ -57,12 +61,13 @@ def main(
 
 
 def run() -> None:
-    """The `lfi` entry point: the app, with an unreachable router said in one line, not a traceback."""
+    """The `lfi` entry point: the app, with an unreachable router or an unusable credentials file said in one line, not a traceback."""
     from common.bus import BusUnreachable
+    from common.credentials import CredentialsError
 
     try:
         app()
-    except BusUnreachable as e:
+    except (BusUnreachable, CredentialsError) as e:
         typer.echo(f"error: {e}", err=True)
         raise SystemExit(1) from None
 

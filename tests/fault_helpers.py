@@ -123,7 +123,18 @@ class BrakeBench:
         # The expert demonstrates for an hour: the truck cruises whenever it is let.
         c.start("learner", "learner", *truck_learner_args("truck", 1, 1.0, 60.0))
         self._start_overseer()
-        truck = ["actor", "--run", self.run, "--connect", self.link.endpoint, "--runs-dir", str(c.runs_dir)]
+        assert c.secrets is not None
+        truck = [
+            "actor",
+            "--run",
+            self.run,
+            "--connect",
+            self.link.endpoint,
+            "--runs-dir",
+            str(c.runs_dir),
+            "--credentials",
+            str(c.secrets.credentials_file("truck-0")),
+        ]
         cluster.Cluster.start(c, "truck", *truck, "--id", "truck-0", "--backend", "truck", "--settings", str(settings), "--policy", "subgoal")
         c.wait_for_log("truck", r"iteration 0: demonstrate for", 120)
         return self
@@ -149,8 +160,9 @@ class BrakeBench:
             c.start("monitor", "monitor", "--runs-dir", str(c.runs_dir))
             c.wait_for_log("monitor", r"monitoring lfi/", 60)
         self.wait_cruising()
-        key, junk = f"lfi/{self.run}/actor/flood/camera", bytes(flood_bytes)
-        with open_session(c.router.client_options()) as flooder:
+        # A stolen actor's credentials (car-9): a key of its own the monitor subscribes to, as every camera's.
+        key, junk = keys.actor_camera(self.run, "car-9"), bytes(flood_bytes)
+        with open_session(c.router.client_options("car-9")) as flooder:
             c.procs["monitor"].send_signal(signal.SIGSTOP)
             at = time.monotonic()
             try:

@@ -116,7 +116,7 @@ def test_a_barrier_with_no_report_says_so_announces_the_phase_again_and_gives_up
 
     # With nobody to report (a token, but no actor behind it), the learner gives up after its attempts.
     run = "barrier-empty"
-    with Cluster(tmp_path / "empty", run) as c, open_session(c.router.client_options()) as session:
+    with Cluster(tmp_path / "empty", run, actors=("ghost",)) as c, open_session(c.router.client_options("ghost")) as session:
         token = declare_alive(session, run, "actor", "ghost")
         start = time.monotonic()
         c.start("learner", "learner", *learner_args(1, 0.2, 0.2, "--phase-timeout", "1", "--phase-attempts", "2"))

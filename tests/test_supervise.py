@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -173,6 +174,9 @@ def test_up_restarts_each_service_killed_during_a_run_and_the_run_completes(tmp_
             os.kill(up.pid(name), signal.SIGKILL)
             up.wait_for(rf"^up: {name} was killed by SIGKILL; restarted it", 30)
             outages[name] = time.monotonic() - killed
+            if name == "router":  # with the arguments it was first started with: the run's secrets, enforced again
+                argv = (Path("/proc") / str(up.pid("router")) / "cmdline").read_bytes().split(b"\0")
+                assert argv[argv.index(b"--secrets") + 1] == str(run / "secrets").encode() and b"--insecure" not in argv
             time.sleep(1.0)
         up.p.wait(timeout=300)
     finally:

@@ -384,7 +384,7 @@ class ActorService:
         self._estop_sub = session.declare_subscriber(estop_key, self._on_estop)
         self._estop_q = session.declare_queryable(estop_key, self._on_estop_query)
         self._overseers: set[str] = set()
-        self._alive = watch_alive(session, s.run, self._on_alive)
+        self._alive = watch_alive(session, s.run, self._on_alive, role="overseer")
         clock = "real time" if self.info.realtime else "lockstep"
         log.info("actor %s drives %s (%s, %d commands, seed %d), spool %s", s.actor_id, s.vehicle.backend, clock, len(self.info.commands), s.seed, spool)
 
@@ -507,7 +507,7 @@ class ActorService:
 
     def report(self, report: ReportMessage) -> None:
         """Deliver a phase report to the learner, retrying until it is acknowledged."""
-        key, payload, delay = keys.learner_report(self.settings.run), encode_report(report), 0.1
+        key, payload, delay = keys.learner_report(self.settings.run, report.actor_id), encode_report(report), 0.1
         while not self.stop.is_set():
             for reply in self.session.get(key, payload=payload, timeout=5.0):
                 if reply.ok is not None:

@@ -117,6 +117,7 @@ class SegmentShipper:
         self, session: zenoh.Session, run: str, spool_dir: str | os.PathLike, settings: ShipperSettings | None = None, *, actor_id: str, start: bool = True
     ):
         self.settings = settings or ShipperSettings()
+        self.actor_id = actor_id
         self.key = keys.learner_ingest(run, actor_id)  # the learner takes only this actor's own segments here
         self.spool_dir = Path(spool_dir)
         self._session = session
@@ -148,11 +149,14 @@ class SegmentShipper:
         """Spool ``segment`` durably and return its id; the thread delivers it later.
 
         Raises `CodecError` for a segment that does not encode (nothing is spooled),
+        ValueError for another actor's segment (its key is this actor's),
         `common.durable.DiskFull` if there is no room for it, OSError if the disk
-        refuses the write otherwise (nothing is spooled either way).
+        refuses the write otherwise (nothing is spooled in any of these cases).
         """
         if self._closed:
             raise RuntimeError("shipper is closed")
+        if segment.actor_id != self.actor_id:
+            raise ValueError(f"shipper of {self.actor_id!r} given a segment of {segment.actor_id!r}")
         record = seal(encode_segment(segment))
         path = self.spool_dir / spool_name(segment.segment_id)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}{TMP_SUFFIX}")

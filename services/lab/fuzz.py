@@ -12,15 +12,14 @@ failure into a refusal ("malformed message"). Anything else is a bug, counted un
 ``unexpected``. For ``signed-weights``, the seeds are the weights payloads signed with a
 key made for the run; every mutation that changes a byte must be refused by the
 signature, before anything is decoded. The suite runs a few thousand mutations per kind
-(tests/common/test_codec_fuzz.py); the full run::
+(tests/common/test_codec_fuzz.py); the command and its settings are
+services/lab/fuzz_cli.py, which imports this module only when it runs. The full run::
 
     nice lfi fuzz --mutations 100000 --out fuzz.json
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import tempfile
 import time
@@ -30,16 +29,12 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-import typer
 
 from common import codec
 from common.codec import CodecError
-from common.options import settings_command
-from common.settings import flag
+from services.lab.fuzz_cli import SIGNED, FuzzSettings
 
-ROOT = Path(__file__).resolve().parents[2]
 KINDS = sorted(codec.MAX_MESSAGE_BYTES)
-SIGNED = "signed-weights"
 CATCH_ALL = "malformed message"
 """What `common.codec` says when a check it did not make on purpose failed."""
 MARKERS = [0x00, 0x7F, 0x80, 0x90, 0xA0, 0xC0, 0xC1, 0xC2, 0xC3, 0xC4, 0xC7, 0xCA, 0xCB, 0xCF, 0xD3, 0xD4, 0xD9, 0xDC, 0xDD, 0xDE, 0xDF, 0xFF]
@@ -265,36 +260,11 @@ def fuzz_signed_weights(seeds: dict[str, list[bytes]], mutations: int, seed: int
     return tally
 
 
-# -- the command ------------------------------------------------------------------------------
-
-
-@dataclass
-class FuzzSettings:
-    """What `lfi fuzz` feeds, and how much."""
-
-    mutations: int = 100_000
-    """Mutated payloads per target (each message kind's decoder, and signed-weights)."""
-    targets: list[str] = field(default_factory=lambda: [*KINDS, SIGNED], metadata=flag("target"))
-    """Targets to fuzz (repeatable): a message kind of common/codec.py, or signed-weights."""
-    seed: int = 0
-    """Seed of the mutations."""
-    seeds_dir: str = str(ROOT / "tests" / "data" / "codec_payloads")
-    """The recorded payloads mutations start from."""
-    out: str | None = None
-    """Also write the tallies as JSON here."""
-
-    def __post_init__(self):
-        if self.mutations < 1:
-            raise ValueError(f"mutations must be at least 1, got {self.mutations}")
-        unknown = sorted(set(self.targets) - {*KINDS, SIGNED})
-        if unknown:
-            raise ValueError(f"unknown fuzz targets {unknown}; choose from {[*KINDS, SIGNED]}")
-
-
 def run_fuzz(settings: FuzzSettings, report: Callable[[Tally], None] | None = None) -> list[Tally]:
+    """Every target of ``settings`` (all of them if it names none), each tally handed to ``report`` as it is done."""
     seeds = load_seeds(Path(settings.seeds_dir))
     tallies = []
-    for target in settings.targets:
+    for target in settings.targets or [*KINDS, SIGNED]:
         if target == SIGNED:
             tally = fuzz_signed_weights(seeds, settings.mutations, settings.seed)
         else:
@@ -303,26 +273,3 @@ def run_fuzz(settings: FuzzSettings, report: Callable[[Tally], None] | None = No
         if report is not None:
             report(tally)
     return tallies
-
-
-def _line(t: Tally) -> str:
-    return (
-        f"{t.target:15} {t.mutations:9,} {t.refused:9,} {t.accepted:9,} {t.unchanged:7,} "
-        f"{t.catch_all:5} {t.unexpected:5} {t.reencode_failures:5} {t.cross_accepted + t.forged:5} {t.seconds:7.1f}"
-    )
-
-
-@settings_command(FuzzSettings)
-def fuzz_command(settings: FuzzSettings):
-    """Feed mutated payloads to every decoder and to the signed-weights check; exit 1 if anything but a designed refusal escapes."""
-    typer.echo(f"{'target':15} {'mutations':>9} {'refused':>9} {'accepted':>9} {'same':>7} {'catch':>5} {'other':>5} {'reenc':>5} {'cross':>5} {'s':>7}")
-    tallies = run_fuzz(settings, report=lambda t: typer.echo(_line(t)))
-    total = sum(t.mutations for t in tallies)
-    typer.echo(f"{total:,} payloads in {sum(t.seconds for t in tallies):.1f} s; failures: {sum(t.failures for t in tallies)}")
-    for t in tallies:
-        for example in t.examples:
-            typer.echo(f"  {t.target}: {example}")
-    if settings.out:
-        Path(settings.out).write_text(json.dumps([dataclasses.asdict(t) for t in tallies], indent=1))
-    if any(t.failures for t in tallies):
-        raise typer.Exit(1)

@@ -1,7 +1,8 @@
 """The learner's side of durable segment delivery: the ingest queryable, acked only after the fsync.
 
 `IngestServer` declares the queryable on ``lfi/<run>/learner/ingest/*`` (each actor
-sends on its own ``ingest/<id>``) with a FIFO channel, so Zenoh's threads only enqueue
+sends on its own ``ingest/<id>``, the only one the access-control list, common/acl.py,
+lets its user query) with a FIFO channel, so Zenoh's threads only enqueue
 the queries; the learner's loop thread calls `serve_pending` between training steps to
 hand each payload to the `SegmentStore` (which decodes it once, the validation, writes
 the received bytes as they are and fsyncs before it returns) and only then reply with
@@ -77,7 +78,7 @@ class IngestCounters:
 
 
 class IngestServer:
-    """The ``learner/ingest`` queryable and the loop-side work of answering it.
+    """The ``learner/ingest/*`` queryable and the loop-side work of answering it.
 
     ``capacity`` bounds the queries waiting in the channel (past it, Zenoh's receiving
     thread blocks: back-pressure on the actors rather than unbounded memory);
@@ -142,7 +143,7 @@ class IngestServer:
 
     def _answer(self, query: zenoh.Query, store: SegmentStore) -> tuple[Segment, bool] | None:
         try:
-            sender = keys.parse_learner_ingest(self.run, str(query.key_expr))
+            sender = keys.parse_learner_key(self.run, str(query.key_expr), "ingest")
         except keys.KeyNameError as e:
             self._reject(query, "key", str(e))
             return None

@@ -43,8 +43,11 @@ def test_keys_follow_the_design_table():
     assert keys.actor_state("r1", "car-0") == "lfi/r1/actor/car-0/state"
     assert keys.overseer_command("r1", "car-0") == "lfi/r1/overseer/car-0/command"
     assert keys.learner_ingest("r1", "car-0") == "lfi/r1/learner/ingest/car-0"
-    assert keys.parse_learner_ingest("r1", keys.learner_ingest("r1", "car-0")) == "car-0"
+    assert keys.learner_report("r1", "car-0") == "lfi/r1/learner/report/car-0"
+    assert keys.parse_learner_key("r1", keys.learner_ingest("r1", "car-0"), "ingest") == "car-0"
+    assert keys.parse_learner_key("r1", keys.learner_report("r1", "car-7"), "report") == "car-7"
     assert zenoh.KeyExpr(keys.all_learner_ingest("r1")).includes(keys.learner_ingest("r1", "car-7"))
+    assert zenoh.KeyExpr(keys.all_learner_reports("r1")).includes(keys.learner_report("r1", "car-7"))
     assert keys.learner_weights("r1") == "lfi/r1/learner/weights"
     assert keys.metrics("r1", "learner", "main") == "lfi/r1/learner/main/metrics"
     assert keys.alive("r1", "actor", "car-0") == "lfi/r1/alive/actor/car-0"
@@ -297,7 +300,7 @@ def test_liveliness_delete_after_sigkill(router):
 
 def test_router_process_stops_cleanly_on_sigterm():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    script = f"import logging; logging.basicConfig(level=logging.INFO); from services.router import run_router; run_router([{endpoint!r}])"
+    script = f"import logging; logging.basicConfig(level=logging.INFO); from services.router import run_router; run_router([{endpoint!r}], secrets=None)"
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
         lines = []

@@ -475,3 +475,22 @@ def test_the_actor_command_ends_on_its_own_full_disk_with_the_place_not_a_vehicl
     errors = [line for line in capsys.readouterr().err.splitlines() if " ERROR " in line]
     assert len(errors) == 1 and f"lfi.actor: disk full at {spool} ({os.strerror(errno.ENOSPC)}): the actor stops" in errors[0]
     assert "cannot drive" not in errors[0]
+
+
+def test_a_segment_of_another_actor_on_this_actors_key_is_refused_and_not_stored(actor_session, learner_session, tmp_path):
+    """The ACL lets each actor query only its own ingest key; what the key cannot say, the learner checks: the sender."""
+    with LearnerLoop(learner_session, tmp_path / "dataset") as learner:
+        querier = actor_session.declare_querier(keys.learner_ingest(RUN, ACTOR), timeout=5)
+        assert wait_until(lambda: querier.matching_status.matching, timeout=5)
+        other = factories.make_segment(1, actor="car-1")
+        replies = list(querier.get(payload=encode_segment(other)))
+        assert [r.err.payload.to_bytes().decode() for r in replies if r.err is not None] == [
+            f"refused: from car-0: segment {other.segment_id!r} names actor 'car-1' but came on the key of 'car-0'"
+        ]
+        counters = learner.server.counters
+        assert (counters.rejected, counters.mismatched, counters.stored) == (1, 1, 0)
+    with (
+        pytest.raises(ValueError, match="shipper of 'car-0' given a segment of 'car-1'"),
+        SegmentShipper(actor_session, RUN, tmp_path / "spool", start=False, actor_id=ACTOR) as shipper,
+    ):
+        shipper.ship(other)
