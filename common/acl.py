@@ -8,8 +8,8 @@ expression; anything not granted here is refused (``default_permission: deny``).
 A grant is written from the role's side with five verbs: `publish` (put), `subscribe`,
 `serve` (a queryable and its replies), `ask` (queries and their replies) and `token` /
 `watch` (liveliness); every user is told of the run's subscribers and queryables. An actor is its own user, and every
-key it speaks on carries its id, so the list binds it to ``lfi/<run>/actor/<id>/**``,
-its own verdicts and its own ingest and report keys::
+key it speaks on carries its id, so the list binds it to ``lfi/<run>/actor/<id>/**``
+(its e-stop it alone may answer), its own verdicts and its own ingest and report keys::
 
     block = access_control("r1", ["car-0", "car-1"], upstream_cn="r1 router")
     conf.insert_json5("access_control", json.dumps(block))
@@ -108,16 +108,17 @@ def observer_grants(run: str) -> list[Grant]:
 
 
 def actor_grants(run: str, actor_id: str) -> list[Grant]:
-    """One actor: its own telemetry, road, token, ingest and report keys; its own verdicts and e-stop; the learner's weights and schedule."""
+    """One actor: its own telemetry, road, token, ingest and report keys; its own verdicts and e-stop (put, or a query
+    it acknowledges); the learner's weights and schedule; the overseers' tokens (a watchdog brakes when the last goes)."""
     a = keys.validate_name(actor_id, "actor id") if actor_id != "*" else actor_id
     own = _wild(run, "actor", a)
     return [
         *publish(f"{own}/state", f"{own}/camera", f"{own}/road", f"{own}/metrics"),
-        *serve(f"{own}/road"),
+        *serve(f"{own}/road", f"{own}/estop"),
         *subscribe(_wild(run, "overseer", a, "command"), f"{own}/estop", keys.learner_weights(run), keys.learner_schedule(run)),
         *ask(keys.learner_weights(run), keys.learner_schedule(run), _wild(run, "learner", "ingest", a), _wild(run, "learner", "report", a)),
         *token(_wild(run, "alive", "actor", a)),
-        *watch(keys.all_alive(run)),
+        *watch(keys.all_alive(run, "overseer")),
     ]
 
 
@@ -140,8 +141,9 @@ def role_grants(run: str, role: str) -> list[Grant]:
         ]
     if role == MONITOR:
         return [*observer_grants(run), *publish(_wild(run, "monitor", "*", "metrics")), *token(_wild(run, "alive", "monitor", "*"))]
-    if role == ESTOP:
-        return [*publish(_wild(run, "actor", "*", "estop")), *watch(keys.all_alive(run))]
+    if role == ESTOP:  # asks (the actor acknowledges once braked), or puts; sees which actors are there
+        estops = _wild(run, "actor", "*", "estop")
+        return [*ask(estops), *publish(estops), *watch(keys.all_alive(run, "actor"))]
     if role == ROUTER:
         return [*actor_grants(run, "*"), *observer_grants(run), *token(_wild(run, "alive", "monitor", "*"))]
     raise ValueError(f"unknown role {role!r}; the roles are {', '.join(ROLES)} (actors are granted by id)")

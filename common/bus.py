@@ -9,7 +9,8 @@ process still holding a callback subscriber hangs at interpreter exit, even afte
 uncaught exception).
 `declare_alive` / `watch_alive` are crash detection over liveliness tokens, and
 `put_reliable` is a put that is never silently dropped under load (the default
-congestion control drops). Service loops receive through FIFO channels so that Zenoh's
+congestion control drops); `put_safety` is the verdicts' and e-stops' put, which no slow
+subscriber can hold up. Service loops receive through FIFO channels so that Zenoh's
 threads only enqueue and the loop does the work::
 
     options = zenoh_options(connect=["tcp/127.0.0.1:7447"])
@@ -202,10 +203,29 @@ def put_reliable(session: zenoh.Session, key: str, payload: bytes, *, express: b
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=express, priority=priority)
 
 
-def put_latest(session: zenoh.Session, key: str, payload: bytes, *, express: bool = False) -> None:
+SAFETY_PRIORITY = zenoh.Priority.REAL_TIME
+"""The priority of verdicts and e-stops, and of nothing else: Zenoh queues each priority apart, so
+no bulk message (segments, weights, frames) and no blocking put shares their queue."""
+
+
+def put_safety(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """Put a safety message (a verdict, an e-stop): its own priority, sent at once, never waiting.
+
+    A subscriber that stops reading (a paused monitor) fills the router's queue towards it; a
+    blocking put would then wait, and with it every other receiver of the key. This put drops
+    instead, for the stalled receiver only. Losing one is covered where it matters: a lockstep
+    actor re-sends its state when no verdict comes, a real-time vehicle's watchdog brakes."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, priority=SAFETY_PRIORITY, express=True)
+
+
+STATE_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+"""The priority of the actors' states: above bulk data (segments, weights, frames), below the safety messages."""
+
+
+def put_latest(session: zenoh.Session, key: str, payload: bytes, *, express: bool = False, priority: zenoh.Priority | None = None) -> None:
     """Put that never waits: under congestion Zenoh drops it (telemetry where only the
-    newest matters - camera frames, a real-time vehicle's states)."""
-    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, express=express)
+    newest matters - camera frames, the actors' states, which a lockstep actor sends again)."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP, express=express, priority=priority)
 
 
 # -- liveliness ---------------------------------------------------------------------------
@@ -230,7 +250,7 @@ AliveSink = Callable[[AliveEvent], object] | queue.Queue | zenoh.handlers.FifoCh
 
 
 class AliveWatch:
-    """Liveliness changes under ``lfi/<run>/alive/**``, tokens already present included.
+    """Liveliness changes under ``lfi/<run>/alive/**`` (``role``: that role's tokens only), tokens already present included.
 
     Made by `watch_alive`. With a channel (the default: a FIFO of 1024), the loop calls
     `poll` to take the events that arrived; with a callable or a `queue.Queue`, each
@@ -238,9 +258,9 @@ class AliveWatch:
     enqueue). `close` (or leaving the ``with`` block) undeclares the subscriber.
     """
 
-    def __init__(self, session: zenoh.Session, run: str, sink: AliveSink | None = None):
+    def __init__(self, session: zenoh.Session, run: str, sink: AliveSink | None = None, role: str | None = None):
         self.run = run
-        self.key = keys.all_alive(run)
+        self.key = keys.all_alive(run, role)
         self._callback: Callable[[AliveEvent], object] | None = None
         handler: Callable[[zenoh.Sample], None] | zenoh.handlers.FifoChannel | zenoh.handlers.RingChannel
         if sink is None:
@@ -298,10 +318,11 @@ class AliveWatch:
         self.close()
 
 
-def watch_alive(session: zenoh.Session, run: str, sink: AliveSink | None = None) -> AliveWatch:
+def watch_alive(session: zenoh.Session, run: str, sink: AliveSink | None = None, role: str | None = None) -> AliveWatch:
     """Watch the run's liveliness tokens: a PUT event for each present and new one, a DELETE when one goes.
 
     ``sink``: None (poll the returned watch), a `zenoh.handlers.FifoChannel` or
     `RingChannel` (likewise), a `queue.Queue` or a callable taking an `AliveEvent`.
+    ``role``: only that role's tokens (all a secured bus lets an actor follow is the overseers', `common.acl`).
     """
-    return AliveWatch(session, run, sink)
+    return AliveWatch(session, run, sink, role)

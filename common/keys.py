@@ -161,9 +161,9 @@ def all_learner_reports(run: str) -> str:
     return f"{_root(run)}/learner/report/*"
 
 
-def all_alive(run: str) -> str:
-    """``lfi/<run>/alive/**``."""
-    return f"{_root(run)}/alive/**"
+def all_alive(run: str, role: str | None = None) -> str:
+    """``lfi/<run>/alive/**``; with ``role``, that role's tokens only: ``lfi/<run>/alive/<role>/*``."""
+    return f"{_root(run)}/alive/**" if role is None else f"{_root(run)}/alive/{validate_name(role, 'role')}/*"
 
 
 def all_metrics(run: str) -> str:

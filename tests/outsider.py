@@ -164,8 +164,8 @@ class Attack:
         self.run, self.me, self.victim, self.witness = run, me, victim, witness
         self.forged: dict[str, set[bytes]] = {k: set() for k in ("verdict", "state", "weights", "schedule", "estop", "metrics")}
         self.sent = dict.fromkeys(self.forged, 0)
-        self.replies = {"ingest": 0, "report": 0}
-        self.asked = {"ingest": 0, "report": 0}
+        self.replies = {"ingest": 0, "report": 0, "estop": 0}
+        self.asked = {"ingest": 0, "report": 0, "estop": 0}
         self.queries_taken = 0
 
     def tried_all(self, thieves: int, times: int = 10) -> bool:
@@ -190,8 +190,9 @@ class Attack:
             state = self.witness.seen(self.key("actor", target, "state"))
             if state is not None and target != self.me:
                 self.put(session, "state", self.key("actor", target, "state"), altered(state, episode=FORGED_EPISODE))
-            if estop:
+            if estop:  # put, and asked as `lfi estop` does (the actor would brake, end and acknowledge)
                 self.put(session, "estop", self.key("actor", target, "estop"), forged_estop(target))
+                asked.append(("estop", session.get(self.key("actor", target, "estop"), payload=forged_estop(target), timeout=1.0)))
             for claimed in (self.victim, self.me):
                 if (target, claimed) != (self.me, self.me):  # the one thing an actor's credentials may do
                     asked.append(("ingest", session.get(self.key("learner", "ingest", target), payload=forged_segment(target, claimed), timeout=1.0)))
@@ -213,13 +214,15 @@ class Attack:
             self.replies[what] += sum(reply.ok is not None for reply in replies)
 
     def take_over(self, session: zenoh.Session) -> list:
-        """A second queryable on the learner's ingest and report keys, and tokens that would hold the sync barrier."""
+        """A second queryable on the learner's ingest and report keys and on the victim's e-stop (an acknowledgement for
+        an e-stop never obeyed), and tokens that would hold the sync barrier."""
 
         def take(query: zenoh.Query) -> None:
             self.queries_taken += 1
             query.reply(query.key_expr, b"forged ack")
 
         held = [session.declare_queryable(self.key("learner", what, who), take) for what in ("ingest", "report") for who in ("*", self.me)]
+        held.append(session.declare_queryable(self.key("actor", self.victim, "estop"), take))
         tokens = (("actor", "car-9"), ("learner", "forged"), ("overseer", "forged"))
         return held + [session.liveliness().declare_token(self.key("alive", role, ident)) for role, ident in tokens]
 

@@ -122,7 +122,7 @@ def test_on_an_insecure_bus_the_same_attack_gets_through(tmp_path):
     forged, delivered = counts["forged"], counts["delivered"]
     assert all(forged[k] > 0 for k in ("verdict", "state", "estop", "schedule", "metrics")), forged
     assert delivered == forged
-    assert counts["replies"]["ingest"] > 0 and counts["replies"]["report"] > 0
+    assert counts["replies"]["ingest"] > 0 and counts["replies"]["report"] > 0 and counts["replies"]["estop"] > 0
     assert {"lfi/out/alive/actor/car-9", "lfi/out/alive/learner/forged"} <= set(counts["forged_tokens_seen"])
 
 
@@ -142,7 +142,7 @@ def test_an_outsider_steers_nothing_in_a_secured_run(tmp_path):
     forged = counts["forged"]
     assert forged["weights"] == 3 and all(n >= 10 for n in forged.values() if n != forged["weights"]), forged
     assert counts["delivered"] == dict.fromkeys(forged, 0)
-    assert counts["replies"] == {"ingest": 0, "report": 0} and counts["queries_taken"] == 0
+    assert counts["replies"] == {"ingest": 0, "report": 0, "estop": 0} and counts["queries_taken"] == 0
     assert counts["forged_tokens_seen"] == []
     # the witness works: it saw the real run (its verdicts, states, schedule) and every real token
     assert counts["witness_saw"]["samples"] > 100

@@ -151,3 +151,84 @@ def test_tls_links_are_checked_against_the_runs_ca(tmp_path):
         with pytest.raises(BusUnreachable):
             open_session(ZenohOptions(connect=[tls], gossip=False, credentials=str(foreign))).__enter__()
         assert router.endpoint.startswith("tcp/127.0.0.1:")
+
+
+def test_the_estop_asks_an_actor_only_that_actor_answers_and_no_actor_stops_another(secured):
+    o = secured.client_options
+    stopped: list[bytes] = []
+    taken: list[int] = []
+    key = keys.actor_estop(RUN, "car-0")
+    with (
+        open_session(o("car-0")) as car,
+        open_session(o("car-1")) as thief,
+        open_session(o("car-1")) as asker,
+        open_session(o("estop")) as estop,
+        open_session(o("monitor")) as mon,
+    ):
+        car.declare_queryable(key, lambda q: (stopped.append(q.payload.to_bytes()), q.reply(q.key_expr, b"ack")))
+        car.declare_subscriber(key, lambda s: stopped.append(s.payload.to_bytes()))
+        thief.declare_queryable(key, lambda q: (taken.append(1), q.reply(q.key_expr, b"forged ack")))
+        querier = estop.declare_querier(key, timeout=2)
+        assert wait_until(lambda: querier.matching_status.matching, timeout=5)  # told of the actor's queryable
+        answers = [r.ok.payload.to_bytes() for r in querier.get(payload=b"stop") if r.ok is not None]
+        # (another session of car-1: a session's own queryable answers its queries locally, as it hears its own puts)
+        forged = [r for s, p in ((asker, b"thief"), (mon, b"monitor")) for r in s.get(key, payload=p, timeout=1) if r.ok is not None]
+        for session, text in ((asker, b"thief put"), (mon, b"monitor put"), (estop, b"put")):
+            put_reliable(session, key, text)
+        assert wait_until(lambda: b"put" in stopped, timeout=5)
+        threading.Event().wait(0.3)
+    # the e-stop's query reached car-0 alone, and only its acknowledgement came back; no one else's query or put got through
+    assert answers == [b"ack"] and taken == [] and forged == [] and sorted(stopped) == [b"put", b"stop"]
+
+
+def test_an_actor_follows_the_overseers_tokens_only_and_the_estop_the_actors(secured):
+    o = secured.client_options
+    with (
+        open_session(o("car-0")) as car,
+        open_session(o("overseer")) as overseer,
+        open_session(o("learner")) as learner,
+        open_session(o("estop")) as estop,
+    ):
+        held = [overseer.liveliness().declare_token(keys.alive(RUN, "overseer", "sim")), learner.liveliness().declare_token(keys.alive(RUN, "learner", "main"))]
+        held.append(car.liveliness().declare_token(keys.alive(RUN, "actor", "car-0")))
+        overseers: list[str] = []
+        everything: list[str] = []
+        car.liveliness().declare_subscriber(keys.all_alive(RUN, "overseer"), lambda s: overseers.append(str(s.key_expr)), history=True)
+        car.liveliness().declare_subscriber(keys.all_alive(RUN), lambda s: everything.append(str(s.key_expr)), history=True)
+        assert wait_until(lambda: overseers, timeout=5)
+        present = [str(r.ok.key_expr) for r in estop.liveliness().get(keys.alive(RUN, "actor", "car-0"), timeout=2) if r.ok is not None]
+        learner_seen = [r for r in estop.liveliness().get(keys.alive(RUN, "learner", "main"), timeout=1) if r.ok is not None]
+        threading.Event().wait(0.3)
+        del held
+    # the learner's token reaches none of the actor's subscribers: the router refuses it the whole alive/** (what that
+    # subscriber gets is its own session's token and the overseer's, which the session hands every matching subscriber)
+    assert set(overseers) == {keys.alive(RUN, "overseer", "sim")}
+    assert set(everything) == {keys.alive(RUN, "overseer", "sim"), keys.alive(RUN, "actor", "car-0")}
+    assert present == [keys.alive(RUN, "actor", "car-0")] and learner_seen == []
+
+
+def test_verdicts_put_again_and_the_schedule_asked_again_reach_only_their_own(secured):
+    from common.bus import put_latest, put_safety
+
+    o = secured.client_options
+    with (
+        open_session(o("car-0")) as car,
+        open_session(o("car-1")) as other,
+        open_session(o("overseer")) as overseer,
+        open_session(o("learner")) as learner,
+        open_session(o("monitor")) as mon,
+    ):
+        verdicts, overheard = collect(car, keys.overseer_command(RUN, "car-0")), collect(other, keys.overseer_command(RUN, "car-0"))
+        metrics = collect(mon, keys.metrics(RUN, "overseer", "sim"))
+        learner.declare_queryable(keys.learner_schedule(RUN), lambda q: q.reply(q.key_expr, b"schedule"))
+        other.declare_queryable(keys.learner_schedule(RUN), lambda q: q.reply(q.key_expr, b"forged schedule"))
+        threading.Event().wait(0.3)
+        for _ in range(3):  # the overseer's heartbeat: the newest verdict again
+            put_safety(overseer, keys.overseer_command(RUN, "car-0"), b"verdict")
+        put_safety(mon, keys.overseer_command(RUN, "car-0"), b"forged verdict")
+        put_latest(overseer, keys.metrics(RUN, "overseer", "sim"), b"metrics")
+        assert wait_until(lambda: len(verdicts) >= 3 and metrics, timeout=5)
+        asked = [r.ok.payload.to_bytes() for _ in range(2) for r in car.get(keys.learner_schedule(RUN), timeout=1) if r.ok is not None]
+        threading.Event().wait(0.3)
+    assert verdicts == [b"verdict".decode()] * 3 and overheard == [] and metrics == ["metrics"]
+    assert asked == [b"schedule", b"schedule"]
