@@ -47,8 +47,14 @@ from common.driving import (
 from common.world import WorldSettings
 from services.actor.simulated import FrameStack, action_space, episode_end, observation_space
 
-# A vehicle counts as "alongside" when its centre is this close along the lane, m.
+# A vehicle counts as "alongside" when its centre is this close along the lane, m,
 ALONGSIDE_M = 10.0
+# now or, during a lane change, at any moment of the next SIDE_LOOKAHEAD_S at today's
+# speeds: a car closing in from behind in the lane the ego is changing into (the ego
+# braking through the change) is alongside before the overseer's delay and the
+# expert's recovery have passed, s. While following its lane the car has no business
+# beside it, and a look-ahead there would only hold off the hand-back.
+SIDE_LOOKAHEAD_S = 1.5
 # Spacing of the points that draw a curved lane's lines on the map, m.
 ROAD_SAMPLE_M = 2.0
 # How far ahead the lane's curvature is averaged, in seconds of travel.
@@ -261,17 +267,21 @@ class DrivingEnv(gym.Env):
         ttc = gap / closing if closing > 1e-6 else TTC_MAX_S
         return gap, float(min(ttc, TTC_MAX_S))
 
-    def _side_clearance(self) -> tuple[float, float]:
-        """Side gaps (m) to the nearest vehicles alongside, left and right, in the ego lane's frame."""
+    def _side_clearance(self, look_ahead_s: float = 0.0) -> tuple[float, float]:
+        """Side gaps (m) to the nearest vehicles alongside (now or within `look_ahead_s`), left and right,
+        in the ego lane's frame."""
         ego = self._ego
         lane = self._env.unwrapped.road.network.get_lane(ego.lane_index)
         s_ego, d_ego = lane.local_coordinates(ego.position)
+        heading = lane.heading_at(s_ego)
+        v_ego = ego.speed * math.cos(ego.heading - heading)
         left = right = SIDE_MAX_M
         for other in self._env.unwrapped.road.vehicles:
             if other is ego:
                 continue
             s_other, d_other = lane.local_coordinates(other.position)
-            if abs(s_other - s_ego) > ALONGSIDE_M:
+            closing = other.speed * math.cos(other.heading - heading) - v_ego
+            if closest_approach(s_other - s_ego, closing, look_ahead_s) > ALONGSIDE_M:
                 continue
             side_gap = abs(d_other - d_ego) - (ego.WIDTH + other.WIDTH) / 2
             if d_other > d_ego:
@@ -300,7 +310,7 @@ class DrivingEnv(gym.Env):
             _from, _to, _ = ego.lane_index
             gap2, ttc2 = self._gap_ahead((_from, _to, route.target_lane))
             gap, ttc = min(gap, gap2), min(ttc, ttc2)
-        clear_left, clear_right = self._side_clearance()
+        clear_left, clear_right = self._side_clearance(0.0 if route.command == COMMAND_FOLLOW else SIDE_LOOKAHEAD_S)
         assert s.target_speed is not None and s.max_steering is not None, "resolved() sets them"
         return Features(
             step=self._steps,
@@ -335,6 +345,15 @@ class DrivingEnv(gym.Env):
             "speed": np.float32(features.speed),
             "command": int(features.command),
         }
+
+
+def closest_approach(ahead: float, closing: float, horizon_s: float) -> float:
+    """The smallest along-lane distance |ahead + closing·t| over t in [0, horizon_s], m: `ahead` is how far
+    the other vehicle is ahead (negative: behind), `closing` its along-lane speed minus the ego's."""
+    later = ahead + closing * horizon_s
+    if ahead * later <= 0:
+        return 0.0
+    return min(abs(ahead), abs(later))
 
 
 def highway_vehicle(world: WorldSettings, realtime: bool = False):

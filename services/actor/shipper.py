@@ -177,6 +177,7 @@ class SegmentShipper:
                 self._pending.setdefault(segment.segment_id, path)
                 self._counters.shipped += 1
                 self._cond.notify_all()
+        log.info("spooled segment %s (%d steps, %d bytes)", segment.segment_id, len(segment.steps), len(record))
         return segment.segment_id
 
     def pending(self) -> int:

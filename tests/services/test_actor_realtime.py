@@ -104,9 +104,11 @@ def test_the_latest_verdict_wins_and_the_loop_never_waits():
     (segment,) = kept
     labelled = segment.steps[segment.labelled].tolist()
     assert labelled == list(range(12, 17)) and np.allclose(segment.label[segment.labelled], EXPERT)
-    # 50 Hz: 29 intervals of 20 ms, never faster
-    gaps = np.diff(vehicle.times)
-    assert gaps.min() > 0.015 and abs(gaps.mean() - 0.02) < 0.004
+    # 50 Hz: step i never before its tick at i x 20 ms (a late step is followed by a shorter
+    # interval back onto the schedule), and the 29 intervals average 20 ms
+    since = np.asarray(vehicle.times) - vehicle.times[0]
+    assert (since >= np.arange(30) * 0.02 - 0.002).all()
+    assert abs(np.diff(vehicle.times).mean() - 0.02) < 0.004
 
 
 def test_a_silent_overseer_stops_the_vehicle_and_ends_the_episode():

@@ -46,9 +46,10 @@ def test_duplicates_are_refused_and_not_written(tmp_path, caplog):
     with SegmentStore(tmp_path) as store:
         assert store.add(seg) is True
         size = (tmp_path / LOG_NAME).stat().st_size
-        with caplog.at_level(logging.WARNING):
+        with caplog.at_level(logging.WARNING, logger="services.learner"):
             assert store.add(seg) is False
-            assert caplog.text == ""
+            # (only the store's own records: a thread another test left may log meanwhile)
+            assert [r for r in caplog.records if r.name.startswith("services.learner")] == []
             assert store.add(make_segment(0, seed=99)) is False  # the id decides, not the content
             assert "re-sent with different content" in caplog.text
         assert (tmp_path / LOG_NAME).stat().st_size == size and len(store) == 1

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from common.driving import COMMAND_FOLLOW, ActionError
-from services.actor.highway import DrivingEnv, WorldSettings
+from common.driving import SIDE_MAX_M
+from services.actor.highway import SIDE_LOOKAHEAD_S, DrivingEnv, WorldSettings, closest_approach
 from services.overseer.expert import Expert
 
 
@@ -103,3 +104,36 @@ def test_unknown_scenario_and_dummy_video_driver_are_clear_errors(monkeypatch):
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     with pytest.raises(RuntimeError, match="all zeros"):
         DrivingEnv(WorldSettings())
+
+
+def test_closest_approach_over_the_look_ahead():
+    assert closest_approach(-20.0, 20.0, 1.5) == 0.0  # 20 m behind, 20 m/s faster: level within 1 s
+    assert closest_approach(-20.0, 10.0, 1.5) == pytest.approx(5.0)  # 10 m/s faster: 5 m behind after 1.5 s
+    assert closest_approach(-20.0, 5.0, 1.5) == pytest.approx(12.5)  # still 12.5 m behind after 1.5 s
+    assert closest_approach(-20.0, -5.0, 1.5) == 20.0  # falling back
+    assert closest_approach(15.0, -4.0, 1.5) == pytest.approx(9.0)  # ahead, the ego closing in
+    assert closest_approach(3.0, 0.0, 1.5) == 3.0
+
+
+def test_a_car_closing_in_from_behind_in_the_next_lane_counts_as_alongside():
+    env = DrivingEnv(WorldSettings(scenario="highway", seed=3, traffic=1))
+    env.reset()
+    road = env._env.unwrapped.road
+    ego = env._ego
+    other = next(v for v in road.vehicles if v is not ego)
+    _from, _to, lane_id = ego.lane_index
+    beside = (_from, _to, lane_id + 1 if lane_id + 1 < len(road.network.graph[_from][_to]) else lane_id - 1)
+    lane = road.network.get_lane(beside)
+    s_ego = lane.local_coordinates(ego.position)[0]
+    other.position = lane.position(s_ego - 20.0, 0.0)
+    other.heading = lane.heading_at(s_ego - 20.0)
+    other.lane_index, other.lane = beside, lane
+    try:
+        other.speed = ego.speed  # 20 m behind at the same speed: not alongside
+        assert max(env._side_clearance(SIDE_LOOKAHEAD_S)) == SIDE_MAX_M
+        other.speed = ego.speed + 10.0  # closing at 10 m/s: 5 m behind within 1.5 s
+        gap = min(env._side_clearance(SIDE_LOOKAHEAD_S))
+        assert 0.0 < gap < lane.width_at(s_ego)
+        assert min(env._side_clearance(0.0)) == SIDE_MAX_M  # not alongside now
+    finally:
+        env.close()

@@ -333,7 +333,7 @@ def test_a_damaged_spool_file_is_set_aside_and_never_sent(actor_session, learner
             flip_payload_byte(spool / spool_name(for_later.segment_id))  # damaged after the start, before its send
             assert shipper.wait_empty(timeout=10)
             counters = shipper.counters
-        assert learner.store.ids() == [segs[i].segment_id for i in (0, 3, 4)]
+        assert sorted(learner.store.ids()) == sorted(segs[i].segment_id for i in (0, 3, 4))  # resent in spool order: mtimes may tie
     assert (counters.damaged, counters.acked) == (3, 3)  # (a retry or two while the learner is not yet matched is fine)
     assert sorted(p.name for p in spool.glob("*.bad")) == sorted(spool_name(s.segment_id)[:-4] + ".bad" for s in (segs[1], segs[2], for_later))
     errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]

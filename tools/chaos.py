@@ -1,0 +1,224 @@
+"""A chaos run: kill -9 of the router, the overseer, the learner, an actor and the monitor,
+each ``--kills`` times at random moments of one bounded `lfi up` run, and what it cost.
+
+The run is `deploy/up.sh` with the settings below (its supervision restarts whatever is
+killed; ``--restarts`` is raised so that the kills are no crash loop). The kills begin
+once iteration 1 drives and come in a seeded random order, each ``--gap`` seconds
+(uniformly drawn) after the previous service was restarted; which actor dies is drawn
+too. Afterwards it checks what the run must keep:
+
+- every iteration's metrics line is there;
+- 0 segments lost and 0 duplicated: the distinct segment ids the actors spooled (every
+  ``spooled segment`` line of every incarnation's log) = the distinct ids in the data
+  set = the records physically in its log file; the actors' spools are empty;
+- and it prints each kill's restart time (kill to the launcher's "restarted it" line),
+  the run's wall time against a run of the same settings without kills (``--baseline``),
+  so the outages' total cost in wall time, and each iteration's drive time.
+
+Usage::
+
+    python tools/chaos.py --baseline            # ~12 min on 2 cores: both runs, under runs/chaos/
+    python tools/chaos.py --kills 1 --seed 3    # a shorter one
+
+Exit status 0 when every check holds, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT)]
+
+from common.durable import HEADER  # noqa: E402
+from services.learner.dataset import SegmentStore  # noqa: E402
+from services.learner.records import LOG_NAME  # noqa: E402
+
+SERVICES = ("router", "overseer", "learner", "actor", "monitor")
+SPOOLED = re.compile(r"spooled segment (\S+) \(")
+RUN_ARGS = (
+    "--actors", "2", "--scenario", "racetrack", "--iterations", "6", "--minutes-per-iteration", "1.0",
+    "--bc-minutes", "0.5", "--bc-steps", "50", "--train-steps", "50",
+)  # fmt: skip
+
+
+class Up:
+    """`deploy/up.sh` in its own process group, its output kept line by line as it comes."""
+
+    def __init__(self, runs_dir: Path, run: str, port: int, restarts: int):
+        env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
+        cmd = ["bash", str(ROOT / "deploy" / "up.sh"), "--runs-dir", str(runs_dir), "--run", run, "--port", str(port), "--restarts", str(restarts), *RUN_ARGS]
+        self.started = time.monotonic()
+        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.p.stdout is not None
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+            print(f"  | {line.rstrip()}", flush=True)
+
+    def count(self, pattern: str) -> int:
+        return sum(1 for line in list(self.lines) if re.search(pattern, line))
+
+    def wait_for_count(self, pattern: str, n: int, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.p.poll() is None:
+            if self.count(pattern) >= n:
+                return True
+            time.sleep(0.02)
+        return self.count(pattern) >= n
+
+    def pid(self, name: str) -> int:
+        """The pid of ``name`` now: from its start line or its last restart line."""
+        found = []
+        for line in list(self.lines):
+            m = re.match(rf"up: {name} \(pid (\d+)\)", line) or re.match(rf"up: {name} .*; restarted it.*\(pid (\d+);", line)
+            if m:
+                found.append(int(m.group(1)))
+        if not found:
+            raise LookupError(f"no pid of {name} in the launcher's output")
+        return found[-1]
+
+    def close(self) -> None:
+        if self.p.poll() is None:
+            os.killpg(self.p.pid, signal.SIGKILL)
+        self._reader.join(5)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_text(path: Path, text: str, timeout: float, up: Up) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and up.p.poll() is None:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def kill_plan(kills: int, actors: int, rng: random.Random) -> list[str]:
+    """The services to kill, in a random order: each of `SERVICES` `kills` times (a random actor each time)."""
+    plan = [name for name in SERVICES for _ in range(kills)]
+    rng.shuffle(plan)
+    return [f"actor-{rng.randrange(actors)}" if name == "actor" else name for name in plan]
+
+
+def log_records(dataset: Path) -> int:
+    """Records physically in the data set's log file (a duplicate would be a second record)."""
+    data, pos, n = (dataset / LOG_NAME).read_bytes(), 0, 0
+    while pos < len(data):
+        _, length, _ = HEADER.unpack_from(data, pos)
+        pos, n = pos + HEADER.size + length, n + 1
+    return n
+
+
+def audit(run: Path, iterations: int) -> dict:
+    """What the run kept: its iterations, the spooled, stored and recorded segments."""
+    spooled: list[str] = []
+    for log in sorted((run / "logs").glob("actor-*.log")):
+        spooled += SPOOLED.findall(log.read_text(errors="replace"))
+    with SegmentStore(run / "dataset") as store:
+        stored = [seg.segment_id for seg in store.segments()]
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    left = sorted(str(p.relative_to(run)) for p in (run / "spool").rglob("*.seg"))
+    out = {
+        "iterations": [m["iteration"] for m in metrics],
+        "drive_s": [round(m.get("drive_s") or 0.0, 1) for m in metrics],
+        "segments_added": sum(m.get("segments_added", 0) for m in metrics),
+        "spooled_lines": len(spooled),
+        "spooled_unique": len(set(spooled)),
+        "stored_unique": len(set(stored)),
+        "log_records": log_records(run / "dataset"),
+        "lost": sorted(set(spooled) - set(stored)),
+        "unknown": sorted(set(stored) - set(spooled)),
+        "left_in_spool": left,
+    }
+    out["ok"] = (
+        out["iterations"] == list(range(iterations))
+        and out["spooled_unique"] == out["stored_unique"] == out["log_records"] > 0
+        and not out["lost"]
+        and not out["unknown"]
+        and not left
+    )
+    return out
+
+
+def run_once(runs_dir: Path, run: str, kills: int, gap: tuple[float, float], seed: int, timeout: float) -> dict:
+    rng = random.Random(seed)
+    plan = kill_plan(kills, 2, rng)
+    # Room for every kill of one service inside the window, and one more.
+    up = Up(runs_dir, run, free_port(), restarts=kills + 1)
+    done: list[dict] = []
+    try:
+        if plan and not wait_for_text(runs_dir / run / "logs" / "actor-0.log", "iteration 1: drive for", 300, up):
+            raise RuntimeError("the run did not reach iteration 1")
+        for name in plan:
+            time.sleep(rng.uniform(*gap))
+            if up.p.poll() is not None:
+                raise RuntimeError(f"the run ended before all kills ({len(done)} of {len(plan)} done)")
+            pattern = rf"^up: {name} was killed by SIGKILL; restarted it"
+            before = up.count(pattern)
+            killed = time.monotonic()
+            os.kill(up.pid(name), signal.SIGKILL)
+            if not up.wait_for_count(pattern, before + 1, 60):
+                raise RuntimeError(f"{name} was not restarted within 60 s")
+            done.append({"service": name, "at_s": round(killed - up.started, 1), "restart_s": round(time.monotonic() - killed, 2)})
+            print(f"chaos: killed {name} at {killed - up.started:.1f} s; restarted after {done[-1]['restart_s']:.2f} s", flush=True)
+        up.p.wait(timeout=timeout)
+    finally:
+        up.close()
+    return {"run": run, "returncode": up.p.returncode, "wall_s": round(time.monotonic() - up.started, 1), "kills": done, **audit(runs_dir / run, 6)}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--kills", type=int, default=3, help="kills of each service (default 3)")
+    p.add_argument("--gap", type=float, nargs=2, default=(4.0, 12.0), metavar=("MIN", "MAX"), help="seconds between a restart and the next kill (default 4 12)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the kill order, the gaps and the actors killed")
+    p.add_argument("--baseline", action="store_true", help="first the same run without kills, for the outages' cost in wall time")
+    p.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "chaos")
+    p.add_argument("--timeout", type=float, default=1200.0, help="seconds the run may take after the last kill")
+    a = p.parse_args()
+    a.runs_dir.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    results = []
+    if a.baseline:
+        results.append(run_once(a.runs_dir, f"baseline-{stamp}", 0, tuple(a.gap), a.seed, a.timeout))
+    results.append(run_once(a.runs_dir, f"chaos-{stamp}", a.kills, tuple(a.gap), a.seed, a.timeout))
+    (a.runs_dir / f"summary-{stamp}.json").write_text(json.dumps(results, indent=2))
+    print()
+    for r in results:
+        print(f"{r['run']}: exit {r['returncode']}, wall {r['wall_s']:.1f} s, {len(r['kills'])} kills, iterations {r['iterations']} (drive s {r['drive_s']})")
+        print(
+            f"  segments: spooled {r['spooled_unique']} distinct ({r['spooled_lines']} spool writes), stored {r['stored_unique']}, "
+            f"records in the log {r['log_records']}; lost {len(r['lost'])}, unknown {len(r['unknown'])}, left in spools {len(r['left_in_spool'])}: "
+            + ("OK" if r["ok"] and r["returncode"] == 0 else "FAILED")
+        )
+        for name in sorted({k["service"] for k in r["kills"]}):
+            times = [k["restart_s"] for k in r["kills"] if k["service"] == name]
+            print(f"  {name}: killed {len(times)}x, restarted after " + ", ".join(f"{t:.2f}" for t in times) + " s")
+    if a.baseline:
+        print(f"outages' cost: {results[1]['wall_s'] - results[0]['wall_s']:+.1f} s of wall time over {len(results[1]['kills'])} kills")
+    return 0 if all(r["ok"] and r["returncode"] == 0 for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
