@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from common.driving import COMMAND_FOLLOW, ActionError
-from common.driving import SIDE_MAX_M
+from common.driving import COMMAND_FOLLOW, SIDE_MAX_M, ActionError
 from services.actor.highway import SIDE_LOOKAHEAD_S, DrivingEnv, WorldSettings, closest_approach
 from services.overseer.expert import Expert
 
