@@ -47,9 +47,10 @@ from services.learner.records import LOG_NAME  # noqa: E402
 
 SERVICES = ("router", "overseer", "learner", "actor", "monitor")
 SPOOLED = re.compile(r"spooled segment (\S+) \(")
+ITERATIONS = 8
 RUN_ARGS = (
-    "--actors", "2", "--scenario", "racetrack", "--iterations", "6", "--minutes-per-iteration", "1.0",
-    "--bc-minutes", "0.5", "--bc-steps", "50", "--train-steps", "50",
+    "--actors", "2", "--scenario", "racetrack", "--iterations", str(ITERATIONS), "--minutes-per-iteration", "1.5",
+    "--bc-minutes", "0.5", "--bc-steps", "100", "--train-steps", "300",
 )  # fmt: skip
 
 
@@ -185,7 +186,7 @@ def run_once(runs_dir: Path, run: str, kills: int, gap: tuple[float, float], see
         up.p.wait(timeout=timeout)
     finally:
         up.close()
-    return {"run": run, "returncode": up.p.returncode, "wall_s": round(time.monotonic() - up.started, 1), "kills": done, **audit(runs_dir / run, 6)}
+    return {"run": run, "returncode": up.p.returncode, "wall_s": round(time.monotonic() - up.started, 1), "kills": done, **audit(runs_dir / run, ITERATIONS)}
 
 
 def main() -> int:

@@ -101,7 +101,10 @@ def send_estop(session, run: str, actor_id: str, payload: bytes, timeout_s: floa
         )
         for reply in replies:
             if reply.err is not None:
-                return reply.err.payload.to_bytes().decode("utf-8", "replace") or "refused"
+                text = reply.err.payload.to_bytes().decode("utf-8", "replace")
+                if text == "Timeout":  # Zenoh's own error when the query ran out of time: nobody refused, ask again
+                    continue
+                return text or "refused"
             try:
                 decode_ack(reply.ok.payload.to_bytes())
                 return ""

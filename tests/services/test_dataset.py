@@ -49,7 +49,7 @@ def test_duplicates_are_refused_and_not_written(tmp_path, caplog):
         with caplog.at_level(logging.WARNING, logger="services.learner"):
             assert store.add(seg) is False
             # (only the store's own records: a thread another test left may log meanwhile)
-            assert [r for r in caplog.records if r.name.startswith("services.learner")] == []
+            assert [r for r in caplog.records if r.name.startswith("services.learner") and r.levelno >= logging.WARNING] == []
             assert store.add(make_segment(0, seed=99)) is False  # the id decides, not the content
             assert "re-sent with different content" in caplog.text
         assert (tmp_path / LOG_NAME).stat().st_size == size and len(store) == 1
