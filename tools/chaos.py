@@ -4,14 +4,16 @@ each ``--kills`` times at random moments of one bounded `lfi up` run, and what i
 The run is `deploy/up.sh` with the settings below (its supervision restarts whatever is
 killed; ``--restarts`` is raised so that the kills are no crash loop). The kills begin
 once iteration 1 drives and come in a seeded random order, each ``--gap`` seconds
-(uniformly drawn) after the previous service was restarted; which actor dies is drawn
-too. Afterwards it checks what the run must keep:
+(uniformly drawn) after the previous service was back on the bus; the actor killed is
+drawn once, and dies every time. Afterwards it checks what the run must keep:
 
 - every iteration's metrics line is there;
 - 0 segments lost and 0 duplicated: the distinct segment ids the actors spooled (every
   ``spooled segment`` line of every incarnation's log) = the distinct ids in the data
   set = the records physically in its log file; the actors' spools are empty;
-- and it prints each kill's restart time (kill to the launcher's "restarted it" line),
+- and it prints each kill's restart time (kill to the launcher's "restarted it" line) and
+  its outage: kill to the service's liveliness token on the bus again (for the router:
+  every service's token, each client having reconnected),
   the run's wall time against a run of the same settings without kills (``--baseline``),
   so the outages' total cost in wall time, and each iteration's drive time.
 
@@ -41,16 +43,28 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT)]
 
+from common.acl import MONITOR  # noqa: E402
+from common.bus import AliveEvent, ZenohOptions, open_session, watch_alive  # noqa: E402
+from common.credentials import Secrets  # noqa: E402
 from common.durable import HEADER  # noqa: E402
 from services.learner.dataset import SegmentStore  # noqa: E402
 from services.learner.records import LOG_NAME  # noqa: E402
 
 SERVICES = ("router", "overseer", "learner", "actor", "monitor")
+TOKENS = {
+    "learner": ("learner", "main"),
+    "overseer": ("overseer", "sim"),
+    "monitor": ("monitor", "main"),
+    "actor-0": ("actor", "car-0"),
+    "actor-1": ("actor", "car-1"),
+}
+"""Each service's liveliness token (`lfi up`'s names; the router has none)."""
+BACK_TIMEOUT_S = 60.0
 SPOOLED = re.compile(r"spooled segment (\S+) \(")
 ITERATIONS = 8
 RUN_ARGS = (
     "--actors", "2", "--scenario", "racetrack", "--iterations", str(ITERATIONS), "--minutes-per-iteration", "1.5",
-    "--bc-minutes", "0.5", "--bc-steps", "100", "--train-steps", "300",
+    "--bc-minutes", "0.5", "--bc-steps", "100", "--train-steps", "100",
 )  # fmt: skip
 
 
@@ -116,10 +130,47 @@ def wait_for_text(path: Path, text: str, timeout: float, up: Up) -> bool:
 
 
 def kill_plan(kills: int, actors: int, rng: random.Random) -> list[str]:
-    """The services to kill, in a random order: each of `SERVICES` `kills` times (a random actor each time)."""
-    plan = [name for name in SERVICES for _ in range(kills)]
+    """The services to kill, in a random order: each of `SERVICES` `kills` times (one actor, drawn, every time)."""
+    actor = f"actor-{rng.randrange(actors)}"
+    plan = [actor if name == "actor" else name for name in SERVICES for _ in range(kills)]
     rng.shuffle(plan)
-    return [f"actor-{rng.randrange(actors)}" if name == "actor" else name for name in plan]
+    return plan
+
+
+class Tokens:
+    """The run's liveliness tokens as the launcher sees them, with when each last came up (monotonic s)."""
+
+    def __init__(self, run_dir: Path, port: int):
+        options = ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"], credentials=str(Secrets(run_dir / "secrets").credentials_file(MONITOR)))
+        self._session_cm = open_session(options)
+        self.session = self._session_cm.__enter__()
+        self.up_at: dict[tuple[str, str], float] = {}
+        self.alive: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+        self._watch = watch_alive(self.session, run_dir.name, self._on_event)
+
+    def _on_event(self, e: AliveEvent) -> None:
+        with self._lock:
+            token = (e.role, e.ident)
+            if e.alive:
+                self.alive.add(token)
+                self.up_at[token] = time.monotonic()
+            else:
+                self.alive.discard(token)
+
+    def back_after(self, tokens: list[tuple[str, str]], since: float, timeout: float) -> float | None:
+        """Seconds from ``since`` until every token in ``tokens`` is alive and came up after ``since``; None on timeout."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if all(t in self.alive and self.up_at.get(t, 0.0) > since for t in tokens):
+                    return max(self.up_at[t] for t in tokens) - since
+            time.sleep(0.01)
+        return None
+
+    def close(self) -> None:
+        self._watch.close()
+        self._session_cm.__exit__(None, None, None)
 
 
 def log_records(dataset: Path) -> int:
@@ -151,6 +202,9 @@ def audit(run: Path, iterations: int) -> dict:
         "lost": sorted(set(spooled) - set(stored)),
         "unknown": sorted(set(stored) - set(spooled)),
         "left_in_spool": left,
+        # An id spooled again (an actor restarted mid-phase drives it again from its seed) whose content
+        # differs from the stored one's: the learner keeps the first and says so.
+        "resent_different": (run / "logs" / "learner.log").read_text(errors="replace").count("re-sent with different content"),
     }
     out["ok"] = (
         out["iterations"] == list(range(iterations))
@@ -166,11 +220,15 @@ def run_once(runs_dir: Path, run: str, kills: int, gap: tuple[float, float], see
     rng = random.Random(seed)
     plan = kill_plan(kills, 2, rng)
     # Room for every kill of one service inside the window, and one more.
-    up = Up(runs_dir, run, free_port(), restarts=kills + 1)
+    port = free_port()
+    up = Up(runs_dir, run, port, restarts=kills + 1)
     done: list[dict] = []
+    tokens: Tokens | None = None
     try:
         if plan and not wait_for_text(runs_dir / run / "logs" / "actor-0.log", "iteration 1: drive for", 300, up):
             raise RuntimeError("the run did not reach iteration 1")
+        if plan:
+            tokens = Tokens(runs_dir / run, port)
         for name in plan:
             time.sleep(rng.uniform(*gap))
             if up.p.poll() is not None:
@@ -181,12 +239,24 @@ def run_once(runs_dir: Path, run: str, kills: int, gap: tuple[float, float], see
             os.kill(up.pid(name), signal.SIGKILL)
             if not up.wait_for_count(pattern, before + 1, 60):
                 raise RuntimeError(f"{name} was not restarted within 60 s")
-            done.append({"service": name, "at_s": round(killed - up.started, 1), "restart_s": round(time.monotonic() - killed, 2)})
-            print(f"chaos: killed {name} at {killed - up.started:.1f} s; restarted after {done[-1]['restart_s']:.2f} s", flush=True)
+            restart_s = time.monotonic() - killed
+            assert tokens is not None
+            # Back: its token up again (the router's restart: every service's, each client having reconnected).
+            back = tokens.back_after(list(TOKENS.values()) if name == "router" else [TOKENS[name]], killed, BACK_TIMEOUT_S)
+            done.append(
+                {"service": name, "at_s": round(killed - up.started, 1), "restart_s": round(restart_s, 2), "back_s": None if back is None else round(back, 2)}
+            )
+            print(f"chaos: killed {name} at {killed - up.started:.1f} s; restarted after {restart_s:.2f} s, back on the bus after {_secs(back)}", flush=True)
         up.p.wait(timeout=timeout)
     finally:
+        if tokens is not None:
+            tokens.close()
         up.close()
     return {"run": run, "returncode": up.p.returncode, "wall_s": round(time.monotonic() - up.started, 1), "kills": done, **audit(runs_dir / run, ITERATIONS)}
+
+
+def _secs(x: float | None) -> str:
+    return f"> {BACK_TIMEOUT_S:.0f} s (not seen)" if x is None else f"{x:.2f} s"
 
 
 def main() -> int:
@@ -210,12 +280,20 @@ def main() -> int:
         print(f"{r['run']}: exit {r['returncode']}, wall {r['wall_s']:.1f} s, {len(r['kills'])} kills, iterations {r['iterations']} (drive s {r['drive_s']})")
         print(
             f"  segments: spooled {r['spooled_unique']} distinct ({r['spooled_lines']} spool writes), stored {r['stored_unique']}, "
-            f"records in the log {r['log_records']}; lost {len(r['lost'])}, unknown {len(r['unknown'])}, left in spools {len(r['left_in_spool'])}: "
+            f"records in the log {r['log_records']}; ids spooled again with other content {r['resent_different']}; "
+            f"lost {len(r['lost'])}, unknown {len(r['unknown'])}, left in spools {len(r['left_in_spool'])}: "
             + ("OK" if r["ok"] and r["returncode"] == 0 else "FAILED")
         )
         for name in sorted({k["service"] for k in r["kills"]}):
-            times = [k["restart_s"] for k in r["kills"] if k["service"] == name]
-            print(f"  {name}: killed {len(times)}x, restarted after " + ", ".join(f"{t:.2f}" for t in times) + " s")
+            kills = [k for k in r["kills"] if k["service"] == name]
+            print(
+                f"  {name}: killed {len(kills)}x at "
+                + ", ".join(f"{k['at_s']:.0f}" for k in kills)
+                + " s; restarted after "
+                + ", ".join(f"{k['restart_s']:.2f}" for k in kills)
+                + " s; back on the bus after "
+                + ", ".join(_secs(k["back_s"]) for k in kills)
+            )
     if a.baseline:
         print(f"outages' cost: {results[1]['wall_s'] - results[0]['wall_s']:+.1f} s of wall time over {len(results[1]['kills'])} kills")
     return 0 if all(r["ok"] and r["returncode"] == 0 for r in results) else 1
