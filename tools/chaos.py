@@ -13,14 +13,14 @@ drawn once, and dies every time. Afterwards it checks what the run must keep:
   set = the records physically in its log file; the actors' spools are empty;
 - and it prints each kill's restart time (kill to the launcher's "restarted it" line) and
   its outage: kill to the service's liveliness token on the bus again (for the router:
-  every service's token, each client having reconnected),
-  the run's wall time against a run of the same settings without kills (``--baseline``),
-  so the outages' total cost in wall time, and each iteration's drive time.
+  every service's token, each client having reconnected); with ``--baseline``, also the
+  wall time of a run of the same settings without kills (a comparison that only means
+  something on an otherwise idle machine), and each iteration's drive time.
 
 Usage::
 
-    python tools/chaos.py --baseline            # ~12 min on 2 cores: both runs, under runs/chaos/
-    python tools/chaos.py --kills 1 --seed 3    # a shorter one
+    python tools/chaos.py                       # ~10 min on 2 cores, under runs/chaos/
+    python tools/chaos.py --baseline --seed 3   # first the same run without kills
 
 Exit status 0 when every check holds, 1 otherwise.
 """
