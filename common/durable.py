@@ -110,17 +110,22 @@ def write_durably(path: Path, data: bytes, tmp: Path | None = None) -> None:
     removed if the write fails."""
     tmp = tmp or path.with_name(f".{path.name}.tmp")
     with disk_full_at(path):
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
-        try:
-            write_all(fd, data)
-            os.fsync(fd)
-        except BaseException:
-            os.close(fd)
-            tmp.unlink(missing_ok=True)
-            raise
-        os.close(fd)
+        write_synced(tmp, data)
         os.replace(tmp, path)
         fsync_dir(path.parent)
+
+
+def write_synced(path: Path, data: bytes) -> None:
+    """Create (or truncate) ``path`` holding ``data``, flushed to disk; removed again if the write fails."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+    try:
+        write_all(fd, data)
+        os.fsync(fd)
+    except BaseException:
+        os.close(fd)
+        path.unlink(missing_ok=True)
+        raise
+    os.close(fd)
 
 
 def fsync_dir(path: Path) -> None:

@@ -15,9 +15,7 @@ import json
 import os
 import re
 import signal
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -29,7 +27,8 @@ from services.lab.cluster import Cluster, ServiceDied
 from services.lab.supervise import CrashLoop, Supervisor, is_crash
 from services.lab.up import Planned
 from services.learner.dataset import SegmentStore
-from test_up import ROOT, ours
+from test_up import ours
+from up_process import UpProcess
 from zenoh_helpers import free_port
 
 
@@ -117,50 +116,8 @@ def test_what_is_no_crash_is_not_restarted_and_the_monitor_keeps_its_recording(t
     assert "feeding the live viewer still at rerun+http://127.0.0.1:9876/proxy" in said[-1]
 
 
-class Up:
-    """`deploy/up.sh` in its own process group, its output read line by line as it comes."""
-
-    def __init__(self, tmp_path, *args: str):
-        env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
-        self.port = free_port()
-        cmd = ["bash", str(ROOT / "deploy" / "up.sh"), "--runs-dir", str(tmp_path), "--port", str(self.port), "--run", "sup", *args]
-        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    def wait_for(self, pattern: str, timeout: float) -> re.Match:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for line in list(self.lines):
-                if m := re.search(pattern, line):
-                    return m
-            assert self.p.poll() is None, "\n".join(self.lines[-40:])
-            time.sleep(0.05)
-        raise AssertionError(f"no line like {pattern!r} within {timeout} s:\n" + "\n".join(self.lines[-40:]))
-
-    def pid(self, name: str) -> int:
-        """The pid of ``name`` now: from its start line, or its last restart line."""
-        found = []
-        for line in self.lines:
-            m = re.match(rf"up: {name} \(pid (\d+)\)", line) or re.match(rf"up: {name} .*; restarted it.*\(pid (\d+);", line)
-            if m:
-                found.append(int(m.group(1)))
-        return found[-1]
-
-    def close(self) -> None:
-        if self.p.poll() is None:
-            os.killpg(self.p.pid, signal.SIGKILL)
-        self._reader.join(5)
-
-
 def test_up_restarts_each_service_killed_during_a_run_and_the_run_completes(tmp_path):
-    up = Up(tmp_path, "--actors", "2", "--scenario", "racetrack", "--iterations", "5", "--minutes-per-iteration", "1.0",
+    up = UpProcess(tmp_path, "sup", free_port(), "--actors", "2", "--scenario", "racetrack", "--iterations", "5", "--minutes-per-iteration", "1.0",
             "--bc-minutes", "0.3", "--bc-steps", "4", "--train-steps", "3", "--restarts", "2")  # fmt: skip
     run = tmp_path / "sup"
     outages: dict[str, float] = {}

@@ -33,22 +33,21 @@ import os
 import random
 import re
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT)]
+sys.path[:0] = [str(ROOT / "tests"), str(ROOT)]
 
 from common.acl import MONITOR  # noqa: E402
 from common.bus import AliveEvent, ZenohOptions, open_session, watch_alive  # noqa: E402
 from common.credentials import Secrets  # noqa: E402
-from common.durable import HEADER  # noqa: E402
+from factories import log_records  # noqa: E402
 from services.learner.dataset import SegmentStore  # noqa: E402
-from services.learner.records import LOG_NAME  # noqa: E402
+from up_process import UpProcess  # noqa: E402
+from zenoh_helpers import free_port  # noqa: E402
 
 SERVICES = ("router", "overseer", "learner", "actor", "monitor")
 TOKENS = {
@@ -68,59 +67,7 @@ RUN_ARGS = (
 )  # fmt: skip
 
 
-class Up:
-    """`deploy/up.sh` in its own process group, its output kept line by line as it comes."""
-
-    def __init__(self, runs_dir: Path, run: str, port: int, restarts: int):
-        env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
-        cmd = ["bash", str(ROOT / "deploy" / "up.sh"), "--runs-dir", str(runs_dir), "--run", run, "--port", str(port), "--restarts", str(restarts), *RUN_ARGS]
-        self.started = time.monotonic()
-        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip("\n"))
-            print(f"  | {line.rstrip()}", flush=True)
-
-    def count(self, pattern: str) -> int:
-        return sum(1 for line in list(self.lines) if re.search(pattern, line))
-
-    def wait_for_count(self, pattern: str, n: int, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and self.p.poll() is None:
-            if self.count(pattern) >= n:
-                return True
-            time.sleep(0.02)
-        return self.count(pattern) >= n
-
-    def pid(self, name: str) -> int:
-        """The pid of ``name`` now: from its start line or its last restart line."""
-        found = []
-        for line in list(self.lines):
-            m = re.match(rf"up: {name} \(pid (\d+)\)", line) or re.match(rf"up: {name} .*; restarted it.*\(pid (\d+);", line)
-            if m:
-                found.append(int(m.group(1)))
-        if not found:
-            raise LookupError(f"no pid of {name} in the launcher's output")
-        return found[-1]
-
-    def close(self) -> None:
-        if self.p.poll() is None:
-            os.killpg(self.p.pid, signal.SIGKILL)
-        self._reader.join(5)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_text(path: Path, text: str, timeout: float, up: Up) -> bool:
+def wait_for_text(path: Path, text: str, timeout: float, up: UpProcess) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and up.p.poll() is None:
         if path.exists() and text in path.read_text(errors="replace"):
@@ -173,15 +120,6 @@ class Tokens:
         self._session_cm.__exit__(None, None, None)
 
 
-def log_records(dataset: Path) -> int:
-    """Records physically in the data set's log file (a duplicate would be a second record)."""
-    data, pos, n = (dataset / LOG_NAME).read_bytes(), 0, 0
-    while pos < len(data):
-        _, length, _ = HEADER.unpack_from(data, pos)
-        pos, n = pos + HEADER.size + length, n + 1
-    return n
-
-
 def audit(run: Path, iterations: int) -> dict:
     """What the run kept: its iterations, the spooled, stored and recorded segments."""
     spooled: list[str] = []
@@ -221,7 +159,7 @@ def run_once(runs_dir: Path, run: str, kills: int, gap: tuple[float, float], see
     plan = kill_plan(kills, 2, rng)
     # Room for every kill of one service inside the window, and one more.
     port = free_port()
-    up = Up(runs_dir, run, port, restarts=kills + 1)
+    up = UpProcess(runs_dir, run, port, "--restarts", str(kills + 1), *RUN_ARGS, echo=True)
     done: list[dict] = []
     tokens: Tokens | None = None
     try:

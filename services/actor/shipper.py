@@ -45,7 +45,7 @@ import zenoh
 
 from common import keys
 from common.codec import CodecError, decode_ack, decode_segment, encode_segment
-from common.durable import DISK_FULL_REPLY, ChecksumError, disk_full_at, fsync_dir, is_sealed, seal, unseal, write_all
+from common.durable import DISK_FULL_REPLY, ChecksumError, disk_full_at, fsync_dir, is_sealed, seal, unseal, write_synced
 from common.segment import Segment
 
 log = logging.getLogger(__name__)
@@ -161,15 +161,7 @@ class SegmentShipper:
         path = self.spool_dir / spool_name(segment.segment_id)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}{TMP_SUFFIX}")
         with disk_full_at(self.spool_dir):
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
-            try:
-                write_all(fd, record)
-                os.fsync(fd)
-            except BaseException:
-                os.close(fd)
-                tmp.unlink(missing_ok=True)
-                raise
-            os.close(fd)
+            write_synced(tmp, record)
             with self._cond:
                 # Under the lock: the thread may be deleting an acked file of the same name.
                 os.replace(tmp, path)
