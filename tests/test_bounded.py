@@ -16,15 +16,19 @@ Timings on a shared machine vary; the bounds are generous, the printed numbers a
 from __future__ import annotations
 
 import re
-import statistics
 
 from fault_helpers import ROOT, memory_under_flood, publish_stall, verdict_latency_under_flood
+
+
+def _ms(values: list[float | None]) -> str:
+    """Round trips for a message: none (no verdict within the wait) printed as such, not a crash before the assertion."""
+    return ", ".join("none" if x is None else f"{x:.1f}" for x in values)
 
 
 def test_a_real_actors_verdict_does_not_wait_behind_20000_forged_states(tmp_path):
     got = verdict_latency_under_flood(ROOT, tmp_path)
     alone, flooded = got["alone_ms"], got["flooded_ms"]
-    print(f"verdict round trip alone: median {statistics.median(alone):.2f} ms; right after 20,000 forged states: {', '.join(f'{x:.1f}' for x in flooded)} ms")
+    print(f"verdict round trip alone: {_ms(alone)} ms; right after 20,000 forged states: {_ms(flooded)} ms")
     assert all(x is not None for x in alone) and all(x is not None for x in flooded), got
     assert max(flooded) < 100.0, got
 

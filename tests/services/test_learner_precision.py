@@ -9,7 +9,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from common.models import ModelSettings, _lookup_on_device, build_model, frames_to_input
+from common.models import ModelSettings, build_model, frames_to_input
 from common.weights import load_named_tensors
 from factories import learner_segment, parameters
 from services.learner.batches import Prefetcher
@@ -139,18 +139,17 @@ def test_published_weights_are_fp32_and_load_into_an_actors_model(tmp_path, prec
 
 
 @pytest.mark.parametrize("channels_last", [False, True])
-def test_input_table_gives_the_bits_of_the_formula_for_every_pixel_value(channels_last):
+def test_input_gives_the_bits_of_the_formula_for_every_pixel_value(channels_last):
     frames = torch.arange(256, dtype=torch.uint8).repeat(8).reshape(2, 4, 16, 16)
     formula = (frames.to(torch.float32) / 255.0 - 0.5) / 0.25
-    x = frames_to_input(frames, torch.float32, channels_last)
-    assert torch.equal(x, formula)
-    assert x.is_contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-    assert torch.equal(frames_to_input(frames, torch.bfloat16, channels_last), formula.to(torch.bfloat16))
-    assert torch.equal(frames_to_input(frames.float(), torch.float32, channels_last), formula)
-    for dtype in (torch.float32, torch.bfloat16):  # what a GPU runs, here on the CPU
-        y = _lookup_on_device(frames, dtype, channels_last)
-        assert torch.equal(y, formula.to(dtype))
-        assert y.is_contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    for dtype in (torch.float32, torch.bfloat16):
+        x = frames_to_input(frames, dtype, channels_last)
+        assert x.dtype == dtype and torch.equal(x, formula.to(dtype))
+        assert x.is_contiguous(memory_format=layout)
+    floats = frames.float()
+    assert torch.equal(frames_to_input(floats, torch.float32, channels_last), formula)
+    assert torch.equal(floats, frames.float())  # a float input is not changed in place
 
 
 # -- device and precision choices -----------------------------------------------------------------
