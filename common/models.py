@@ -207,13 +207,20 @@ class Encoder(nn.Module):
         self.project = nn.Linear(self.trunk.out_dim + 1, settings.feature_dim)
 
     def forward(self, frames: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        return self.with_speed(self.image_features(frames), speed)
+
+    def image_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """The trunk's features of the frames [B, trunk.out_dim], before the speed joins."""
         s = self.settings
         expected = (s.frame_stack, s.frame_size, s.frame_size)
         if frames.dim() != 4 or tuple(frames.shape[1:]) != expected:
             raise ValueError(f"frames must be [B, {expected[0]}, {expected[1]}, {expected[2]}], got {list(frames.shape)}")
-        x = frames_to_input(frames, self._input_dtype(frames.device), self._channels_last())
-        v = speed.to(device=x.device, dtype=torch.float32).reshape(-1, 1) * s.speed_scale
-        return F.elu(self.project(torch.cat([self.trunk(x), v], dim=1)))
+        return self.trunk(frames_to_input(frames, self._input_dtype(frames.device), self._channels_last()))
+
+    def with_speed(self, features: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """s_t from the trunk's `image_features` and the speed [B]."""
+        v = speed.to(device=features.device, dtype=torch.float32).reshape(-1, 1) * self.settings.speed_scale
+        return F.elu(self.project(torch.cat([features, v], dim=1)))
 
     def _input_dtype(self, device: torch.device) -> torch.dtype:
         if torch.is_autocast_enabled(device.type) and torch.get_autocast_dtype(device.type) == torch.bfloat16:
@@ -252,7 +259,11 @@ class BranchedPolicy(nn.Module):
 
     def forward(self, frames: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(steer [B] in [-1, 1], brake logit [B])."""
-        return _steer_brake(self.heads(self.encoder(frames, speed), command))
+        return self.outputs_from(self.encoder(frames, speed), command)
+
+    def outputs_from(self, state: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every output of the network from an encoded state s_t: (steer, brake logit)."""
+        return _steer_brake(self.heads(state, command))
 
 
 # ---------------------------------------------------------------- the hierarchy
@@ -322,7 +333,10 @@ class SubgoalPolicy(nn.Module):
     def forward_with_goals(self, frames: torch.Tensor, speed: torch.Tensor, command: torch.Tensor):
         """The inference path plus, from the same ψ(o_t), ĝ_{t+k} and g_t = φ(ψ(o_t)):
         (steer, brake logit, ĝ_{t+k}, g_t). The actor keeps ĝ to compare with the g it reaches k steps later."""
-        state = self.encoder(frames, speed)
+        return self.outputs_from(self.encoder(frames, speed), command)
+
+    def outputs_from(self, state: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every output of the network from an encoded state s_t: (steer, brake logit, ĝ_{t+k}, g_t)."""
         g_hat = self.top(state, command)
         steer, brake_logit = self.bottom(state, g_hat)
         return steer, brake_logit, g_hat, self.goal_encoder(state)

@@ -6,10 +6,12 @@ the public key (PEM), which the launcher hands every actor (``lfi actor
 --weights-key``; another host's actors get a copy of the file). `ensure_key_pair`
 makes the pair once per run and finds it again after that, so a learner restarted
 with ``--resume`` signs with the key its actors already hold. On the wire a signed
-message is ``b"LFW1" | signature (64 bytes) | message``, the signature being over
-``b"lfi/weights/v1\\0" | run name | b"\\0" | SHA-512(message)``: the message is hashed
-once (a weights message is up to 256 MB) and the run is named, so signed weights of
-one run are no weights of another even under the same key. Verification raises
+message is ``b"LFW2" | signature (64 bytes) | message``, the signature being over
+``b"lfi/weights/v2\\0" | run name | b"\\0" | SHA-256(message)``: the message is hashed
+once, by hashlib (a weights message is up to 256 MB; SHA-256 runs on the CPU's SHA
+instructions, 2-3 times as fast as the SHA-512 inside Ed25519 over the same bytes),
+and the run is named, so signed weights of one run are no weights of another even under
+the same key. (``LFW1``, signed over SHA-512, is no longer read.) Verification raises
 `SignatureError`, a `common.codec.CodecError`, so a receiver refuses a forged, unsigned
 or altered message exactly as it refuses a malformed one::
 
@@ -35,11 +37,11 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from common.codec import MAX_MESSAGE_BYTES, CodecError
 from common.durable import fsync_dir
 
-MAGIC = b"LFW1"
+MAGIC = b"LFW2"
 SIGNATURE_BYTES = 64
 HEADER_BYTES = len(MAGIC) + SIGNATURE_BYTES
 MAX_SIGNED_BYTES = HEADER_BYTES + MAX_MESSAGE_BYTES["weights"]
-CONTEXT = b"lfi/weights/v1\0"
+CONTEXT = b"lfi/weights/v2\0"
 """Prefixed to what is signed: a signature made for anything else (another protocol, a later format) never verifies here."""
 
 SIGNING_DIR = "signing"
@@ -65,7 +67,7 @@ def public_key_path(run_dir: str | os.PathLike) -> Path:
 
 
 def _signed_data(run: str, message) -> bytes:
-    return CONTEXT + run.encode("utf-8") + b"\0" + hashlib.sha512(message).digest()
+    return CONTEXT + run.encode("utf-8") + b"\0" + hashlib.sha256(message).digest()
 
 
 class WeightsSigner:
@@ -108,7 +110,7 @@ class WeightsVerifier:
         if view.nbytes > MAX_SIGNED_BYTES:
             raise SignatureError(f"signed weights: {view.nbytes} bytes, over the {MAX_SIGNED_BYTES}-byte cap")
         if view.nbytes <= HEADER_BYTES or view[: len(MAGIC)] != MAGIC:
-            raise SignatureError("weights are not signed (no signature header): refused")
+            raise SignatureError(f"weights are not signed (no {MAGIC.decode()} signature header): refused")
         signature, message = view[len(MAGIC) : HEADER_BYTES], view[HEADER_BYTES:]
         try:
             self._key.verify(bytes(signature), _signed_data(self.run, message))

@@ -109,7 +109,7 @@ def altered(payload: bytes, **changes) -> bytes:
     return msgpack.packb(msg)
 
 
-SIGNED_MAGIC, SIGNATURE_BYTES = b"LFW1", 64
+SIGNED_MAGIC, SIGNATURE_BYTES = b"LFW2", 64
 """The signed weights frame the README tables: magic, an Ed25519 signature, the message."""
 
 

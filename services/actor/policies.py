@@ -8,6 +8,8 @@ the `Policy` shape the actor expects: a `version` and `act(observation)`.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 from typing import cast
 
@@ -92,10 +94,13 @@ class LearnedPolicy:
     """A trained network driving: weights arrive as named tensors and are swapped in whole.
 
     `update(payload)` validates the whole payload against the model before it touches a
-    single parameter (`common.weights.load_named_tensors`), then runs the network on
-    probe inputs (black, white and noise frames, every command, a few speeds): weights
-    whose output there is not finite are refused and the model put back as it was. So a
-    bad set of weights is refused and the car keeps driving with the version it had.
+    single parameter (`common.weights.check_named_tensors`), copies it into the model's
+    parameters in place, then runs the network on probe inputs (black, white and noise
+    frames, every command, a few speeds): weights whose output there is not finite are
+    refused and the values of the version driving copied back. So a bad set of weights
+    is refused and the car keeps driving with the version it had. The checked tensors of
+    the version driving and of the one before it are kept (views of the bytes they
+    arrived in) to put back.
 
     If a version that passed the probe still produces an action no vehicle may take
     (non-finite: the network overflowed on a real frame), `act` brakes for that step,
@@ -108,7 +113,7 @@ class LearnedPolicy:
         import torch
 
         from common.models import build_model
-        from common.weights import fingerprint
+        from common.weights import NamedTensors, fingerprint
 
         # Batch-1 inference gains nothing from more threads, and extra OpenMP threads
         # spinning beside a training learner on the same cores slow everyone down.
@@ -127,8 +132,10 @@ class LearnedPolicy:
         """Versions refused while they drove (their action was not one a vehicle may take)."""
         self.on_refused = None
         """Called with the reason when a driving version is refused (`Vehicle.fault`: a real truck brakes)."""
-        self._previous: tuple[int, dict] | None = None
-        """The version before the one driving and its weights: what a refused version gives way to."""
+        self._driving = NamedTensors.copy_of(self.model, self.version)
+        """The version driving and its values: what the model is put back to when a new version fails the probe."""
+        self._previous: NamedTensors | None = None
+        """The version before the one driving and its values: what a refused version gives way to."""
         self.subgoals: SubgoalDistance | None = None
         """Tracks the live sub-goal distance once `track_subgoals(k)` was called (sub-goal policies)."""
         if payload is not None:
@@ -154,17 +161,17 @@ class LearnedPolicy:
 
         `WeightsError`, with the model as it was, if the payload does not fit the model or
         the network's outputs on the probe inputs are not finite."""
-        from common.weights import WeightsError, load_named_tensors
+        from common.weights import WeightsError, check_named_tensors
 
-        previous = (self.version, {name: t.clone() for name, t in self.model.state_dict().items()})
-        version = load_named_tensors(self.model, payload)
+        weights = check_named_tensors(self.model, payload)
+        weights.load_into(self.model)
         problem = probe_problem(self.model)
         if problem is not None:
-            self.model.load_state_dict(previous[1])
-            self.refused_up_to = max(self.refused_up_to, version)
-            raise WeightsError(f"version {version}: {problem}")
-        self.version, self._previous = version, previous
-        return version
+            self._driving.load_into(self.model)
+            self.refused_up_to = max(self.refused_up_to, weights.version)
+            raise WeightsError(f"version {weights.version}: {problem}")
+        self.version, self._driving, self._previous = weights.version, weights, self._driving
+        return self.version
 
     def act(self, observation: dict) -> np.ndarray:
         from common.driving import ActionError
@@ -190,10 +197,11 @@ class LearnedPolicy:
         bad, previous = self.version, self._previous
         self.refused_up_to, self.refusals, self._previous = max(self.refused_up_to, bad), self.refusals + 1, None
         if previous is None:
-            self.version = -1  # the version before failed too: nothing left to drive with
+            # The version before failed too: nothing left to drive with (its values stay, unused).
+            self.version, self._driving = -1, dataclasses.replace(self._driving, version=-1)
         else:
-            self.model.load_state_dict(previous[1])
-            self.version = previous[0]
+            previous.load_into(self.model)
+            self.version, self._driving = previous.version, previous
         if self.subgoals is not None:
             self.subgoals.reset()
         now = f"driving on with version {self.version}" if not self.braking else "braking at every step until good weights arrive"
@@ -206,27 +214,39 @@ def probe_problem(model) -> str | None:
     """Why ``model``'s outputs on the probe inputs are not all finite, or None if they are.
 
     The probes: black, white and fixed-seed noise frames, at every command and at each
-    of `PROBE_SPEEDS`; one batched forward pass, a few milliseconds on a CPU."""
+    of `PROBE_SPEEDS`; one batched pass, in which each frame goes through the encoder's
+    trunk once (the trunk is most of the cost) and its features then join every speed
+    and command: about 3 ms on a CPU core for the sub-goal network."""
     import torch
 
     s = model.settings
-    frames = [np.zeros((s.frame_stack, s.frame_size, s.frame_size), np.uint8), np.full((s.frame_stack, s.frame_size, s.frame_size), 255, np.uint8)]
-    frames.append(np.random.default_rng(0).integers(0, 256, (s.frame_stack, s.frame_size, s.frame_size), dtype=np.uint8))
-    cases = [(f, v, c) for f in frames for v in PROBE_SPEEDS for c in range(s.n_commands)]
     device = next(model.parameters()).device
-    x = torch.from_numpy(np.stack([f for f, _, _ in cases])).to(device)
-    speed = torch.tensor([v for _, v, _ in cases], dtype=torch.float32, device=device)
-    command = torch.tensor([c for _, _, c in cases], dtype=torch.long, device=device)
+    frames, frame_of, speed, command = (t.to(device) for t in _probe_inputs(s.frame_stack, s.frame_size, s.n_commands))
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
-            outputs = model.forward_with_goals(x, speed, command) if hasattr(model, "forward_with_goals") else model(x, speed, command)
+            state = model.encoder.with_speed(model.encoder.image_features(frames)[frame_of], speed)
+            outputs = model.outputs_from(state, command)
     finally:
         model.train(was_training)
     names = ("steer", "brake logit", "sub-goal", "goal embedding")
     bad = [name for name, out in zip(names, outputs) if not bool(torch.isfinite(out).all())]
     return f"its {' and '.join(bad)} output is not finite on the probe inputs" if bad else None
+
+
+@functools.cache
+def _probe_inputs(frame_stack: int, frame_size: int, n_commands: int):
+    """`probe_problem`'s inputs: the three frames, and for each case its frame's index, speed and command."""
+    import torch
+
+    shape = (frame_stack, frame_size, frame_size)
+    frames = np.stack([np.zeros(shape, np.uint8), np.full(shape, 255, np.uint8), np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)])
+    cases = [(f, v, c) for f in range(len(frames)) for v in PROBE_SPEEDS for c in range(n_commands)]
+    frame_of = torch.tensor([f for f, _, _ in cases], dtype=torch.long)
+    speed = torch.tensor([v for _, v, _ in cases], dtype=torch.float32)
+    command = torch.tensor([c for _, _, c in cases], dtype=torch.long)
+    return torch.from_numpy(frames), frame_of, speed, command
 
 
 class SubgoalDistance:

@@ -2,8 +2,11 @@
 
 `WeightSubscriber` keeps the newest payload that arrived on ``learner/weights`` (a ring
 of one: only the newest matters) and asks the learner's queryable for the latest at
-start. The actor's loop calls `update(policy)` between steps, never inside one, which
-takes the pending payload and refuses it, in this order:
+start. Its own thread opens each newest arrival off the actor's loop: checks the
+signature over every byte and decodes the message (views of the received bytes, no
+copy), and leaves the result, or why it was refused, pending. The actor's loop calls
+`update(policy)` between steps, never inside one, which takes what is pending and
+refuses it, in this order:
 
 1. not signed by the run's key (`common.signing`): forged, unsigned, or changed by as
    much as one bit; checked before a byte of it is decoded;
@@ -14,7 +17,8 @@ takes the pending payload and refuses it, in this order:
    the jump of it (a learner that really is far ahead keeps counting; a stray huge
    version, the 2⁶² that once masked every later version, is not followed by its successor);
 4. tensors that do not fit the model or are out of range, or outputs on the probe
-   inputs that are not finite (`LearnedPolicy.update`).
+   inputs that are not finite (`LearnedPolicy.update`, which copies the tensors into
+   the model's parameters in place).
 
 A version no newer than the one driving, or than one refused before, is ignored
 without a word (the learner re-announces its latest). Each refusal is counted by its
@@ -38,7 +42,7 @@ import os
 import threading
 from collections import Counter
 from pathlib import Path
-from typing import cast
+from typing import NamedTuple, cast
 
 import zenoh
 
@@ -57,6 +61,13 @@ LOG_EVERY_S = 10.0
 """A refusal of the same reason is logged at most this often (a flood of forged weights is one line, with its count)."""
 
 
+class Refused(NamedTuple):
+    """Weights the opener thread refused: the reason `refusals` counts them under, and why."""
+
+    reason: str
+    why: str
+
+
 class WeightSubscriber:
     """See the module docstring."""
 
@@ -67,7 +78,12 @@ class WeightSubscriber:
         self.key_path, self.max_version_jump = Path(key_path), max_version_jump
         self._verifier: WeightsVerifier | None = None
         self._lock = threading.Lock()
-        self._pending: bytes | None = None
+        self._arrived = threading.Condition(self._lock)
+        self._arrival: zenoh.ZBytes | None = None
+        """The newest payload heard, not yet opened."""
+        self._pending: WeightsMessage | Refused | None = None
+        """The newest weights opened (signature checked, decoded), or why they were refused: what `update` takes."""
+        self._closed = False
         self.unconfirmed: int | None = None
         """The version last refused as a jump, until a version is taken: what a confirming successor must lie beyond."""
         self.refused = 0
@@ -77,11 +93,35 @@ class WeightSubscriber:
         self._log = Throttled(log, LOG_EVERY_S)
         self.on_refused = None
         """Called with the reason when weights are refused (`Vehicle.fault`: a real truck brakes)."""
+        self._opener = threading.Thread(target=self._open_arrivals, name="weights-opener", daemon=True)
+        self._opener.start()
         self._subscriber = session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        with self._lock:  # only the newest matters: a ring of one
-            self._pending = sample.payload.to_bytes()
+        with self._arrived:  # only the newest matters: a ring of one
+            self._arrival = sample.payload
+            self._arrived.notify()
+
+    def _open_arrivals(self) -> None:
+        """The opener thread: open the newest arrival, leave it pending, wait for the next."""
+        while True:
+            with self._arrived:
+                self._arrived.wait_for(lambda: self._arrival is not None or self._closed)
+                payload, self._arrival = self._arrival, None
+                if self._closed or payload is None:
+                    return
+            opened = self._open(payload.to_bytes())
+            with self._lock:
+                self._pending = opened
+
+    def _open(self, data: bytes) -> WeightsMessage | Refused:
+        """The weights message in signed ``data``, or why it is refused (the signature first, before a byte is decoded)."""
+        try:
+            return decode_weights(cast(bytes, self._verified(data)))  # the codec's decoders take any bytes-like view
+        except (SignatureError, SigningKeyError) as e:
+            return Refused("signature", str(e))
+        except CodecError as e:
+            return Refused("message", str(e))
 
     def fetch_latest(self, timeout: float = 2.0) -> bool:
         """Ask the learner for the current weights (late joiners); True if a signed answer came.
@@ -92,29 +132,23 @@ class WeightSubscriber:
         for reply in self.session.get(self.key, timeout=timeout):
             if reply.ok is None:
                 continue
-            data = reply.ok.payload.to_bytes()
-            try:
-                self._verified(data)
-            except (SignatureError, SigningKeyError) as e:
-                self._refuse("signature", str(e), None)
+            opened = self._open(reply.ok.payload.to_bytes())
+            if isinstance(opened, Refused) and opened.reason == "signature":
+                self._refuse("signature", opened.why, None)
                 continue
             with self._lock:
-                self._pending = data
+                self._pending = opened
             got = True
         return got
 
     def update(self, policy: LearnedPolicy) -> bool:
         """Load the pending weights if they pass every check and are newer; True if the policy changed."""
         with self._lock:
-            data, self._pending = self._pending, None
-        if data is None:
+            msg, self._pending = self._pending, None
+        if msg is None:
             return False
-        try:
-            msg = decode_weights(cast(bytes, self._verified(data)))  # the codec's decoders take any bytes-like view
-        except (SignatureError, SigningKeyError) as e:
-            return self._refuse("signature", str(e), policy)
-        except CodecError as e:
-            return self._refuse("message", str(e), policy)
+        if isinstance(msg, Refused):
+            return self._refuse(msg.reason, msg.why, policy)
         if msg.policy != self.policy_kind:
             return self._refuse("policy", f"weights are for a {msg.policy} policy, this actor drives {self.policy_kind}", policy)
         if msg.fingerprint != policy.fingerprint:
@@ -139,7 +173,7 @@ class WeightSubscriber:
         return True
 
     def _verified(self, data: bytes) -> memoryview:
-        if self._verifier is None:
+        if self._verifier is None:  # the opener thread and fetch_latest may both read it first: either copy serves
             # Read once, then held: the run's key does not change while an actor drives.
             self._verifier = WeightsVerifier.from_file(self.key_path, self.run)
             log.info("verifying weights with the learner's public key %s", self.key_path)
@@ -163,3 +197,7 @@ class WeightSubscriber:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+        with self._arrived:
+            self._closed = True
+            self._arrived.notify()
+        self._opener.join()

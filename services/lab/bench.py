@@ -7,7 +7,8 @@ Prints one table per measurement (numbers go into the README):
    `DrivingEnv` stepping with the same policy inference and the in-process overseer
    and backtracker in one process (the ratio is the cost the bus adds), per scenario;
 2. weight propagation: learner put → swapped in every actor, p50/p99 ms, for the real
-   model size, with 1 and 4 actor processes;
+   model size, with 1 and 4 actor processes, float32 on the wire and bfloat16
+   (``--weights-bf16``);
 3. verdict round trip (state put → verdict received) p50/p99 ms, from (1)'s actors;
 4. ingest throughput: frames per second acknowledged durable, one shipper to the learner's
    ingest server and data set;
@@ -190,7 +191,8 @@ def weight_probe(endpoint: str, run: str, versions: int, key_path: str) -> None:
         sub.close()
 
 
-def weight_propagation(actors: int, versions: int = 20) -> dict:
+def weight_propagation(actors: int, versions: int = 20, bf16: bool = False) -> dict:
+    """Sign and put ``versions`` versions 0.3 s apart to ``actors`` probe processes; the latency of each to the last actor."""
     import torch
 
     from common import keys
@@ -231,7 +233,7 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
                 with torch.no_grad():
                     for param in model.parameters():
                         param.add_(0.001)
-                data = signer.sign(encode_weights(to_named_tensors(model, v), "subgoal", fingerprint(model)))
+                data = signer.sign(encode_weights(to_named_tensors(model, v, bf16=bf16), "subgoal", fingerprint(model)))
                 size = len(data)
                 put_at[v] = time.time()
                 put_reliable(session, keys.learner_weights("wbench"), data)
@@ -244,7 +246,14 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
                     r = json.loads(line)
                     landed.setdefault(r["version"], []).append(r["t"])
         latencies = [1e3 * (max(ts) - put_at[v]) for v, ts in landed.items() if len(ts) == actors]
-        return {"actors": actors, "versions": len(latencies), "mb": size / 1e6, "p50_ms": _percentile(latencies, 0.5), "p99_ms": _percentile(latencies, 0.99)}
+        return {
+            "actors": actors,
+            "wire": "bfloat16" if bf16 else "float32",
+            "versions": len(latencies),
+            "mb": size / 1e6,
+            "p50_ms": _percentile(latencies, 0.5),
+            "p99_ms": _percentile(latencies, 0.99),
+        }
     finally:
         for p in probes:
             if p.poll() is None:
@@ -467,11 +476,11 @@ def run_bench(settings: BenchSettings) -> None:
         typer.echo(f"{scenario} | {base:.1f} | {a['steps_per_s']:.1f} | {a['steps_per_s'] / base:.2f} | {a['rtt_p50_ms']:.2f} | {a['rtt_p99_ms']:.2f}")
     if "weights" in parts:
         typer.echo("\n(2) weight propagation, learner put -> swapped in every actor")
-        typer.echo("actors | versions | MB | p50 ms | p99 ms")
-    for n in (1, 4) if "weights" in parts else ():
-        w = weight_propagation(n)
-        results[f"weights/{n}"] = w
-        typer.echo(f"{n} | {w['versions']} | {w['mb']:.1f} | {w['p50_ms']:.1f} | {w['p99_ms']:.1f}")
+        typer.echo("actors | wire | versions | MB | p50 ms | p99 ms")
+    for n, bf16 in [(n, bf16) for bf16 in (False, True) for n in (1, 4)] if "weights" in parts else ():
+        w = weight_propagation(n, bf16=bf16)
+        results[f"weights/{n}" + ("/bf16" if bf16 else "")] = w
+        typer.echo(f"{n} | {w['wire']} | {w['versions']} | {w['mb']:.1f} | {w['p50_ms']:.1f} | {w['p99_ms']:.1f}")
     if "ingest" in parts:
         typer.echo("\n(4) ingest throughput (100-step segments of 84x84 frames, acknowledged after fsync)")
         i = ingest_throughput()

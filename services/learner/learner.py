@@ -158,11 +158,11 @@ class Learner:
         self.version += 1
         return self.weights()
 
-    def weights(self) -> dict:
-        """The current version's weights as named tensors."""
+    def weights(self, bf16: bool = False) -> dict:
+        """The current version's weights as named tensors (float32 ones as bfloat16 if ``bf16``)."""
         if self.version < 0:
             raise RuntimeError("no version published yet")
-        return to_named_tensors(self.model, self.version)
+        return to_named_tensors(self.model, self.version, bf16=bf16)
 
     # -- checkpoints ---------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> Path:

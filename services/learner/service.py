@@ -188,7 +188,7 @@ class LearnerService:
         query.reply(query.key_expr, encode_ack(f"report/{report.actor_id}/{report.iteration}/{report.phase}", stored=True, duplicate=False))
 
     def publish_weights(self) -> None:
-        payload = self.learner.weights()
+        payload = self.learner.weights(bf16=self.settings.weights_bf16)
         self.weights_bytes = self.signer.sign(encode_weights(payload, self.s.policy, fingerprint(self.learner.model)))
         put_reliable(self.session, self._weights_key, self.weights_bytes)
         log.info("published version %d (%.1f MB)", self.learner.version, len(self.weights_bytes) / 1e6)

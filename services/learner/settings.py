@@ -265,6 +265,8 @@ class LearnerServiceSettings:
     """Phase timeouts in a row with no report at all before the learner gives up (exit status 3; --resume continues)."""
     publish_every: int = 200
     """async: gradient steps between published versions."""
+    weights_bf16: bool = False
+    """Publish the weights as bfloat16: half the bytes to every actor, each weight rounded to 8 significant bits (actors widen them to float32 again)."""
     disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))
     """While the disk is full the run pauses: a checkpoint or metrics line is tried again this often, s (ingest answers "disk full" meanwhile)."""
     ingest: IngestSettings = field(default_factory=IngestSettings, metadata=panel("Ingest"))

@@ -70,6 +70,24 @@ def test_subgoal_methods():
     assert model.act_from(state, g)[0].shape == (3,)
 
 
+@pytest.mark.parametrize("policy", ["branched", "subgoal"])
+def test_outputs_from_the_trunk_features_of_each_frame_once_equal_the_full_forward_pass(policy):
+    """What the weights' probe computes (services/actor/policies.py::probe_problem): each frame through the trunk once, its
+    features then joined with every speed and command, gives the network's outputs on every case."""
+    torch.manual_seed(0)
+    s = ModelSettings(policy=policy, **SMALL)
+    model = build_model(s).eval()
+    frames, speed, command = inputs(s, [0, 1, 2, 0, 1, 2])
+    frame_of = torch.tensor([0, 0, 0, 1, 1, 1])
+    with torch.no_grad():
+        state = model.encoder.with_speed(model.encoder.image_features(frames[:2])[frame_of], speed)
+        probed = model.outputs_from(state, command)
+        full = model.forward_with_goals(frames[frame_of], speed, command) if policy == "subgoal" else model(frames[frame_of], speed, command)
+    assert len(probed) == len(full) == (4 if policy == "subgoal" else 2)
+    for a, b in zip(probed, full):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_branched_command_selects_the_branch():
     torch.manual_seed(0)
     s = ModelSettings(**SMALL)

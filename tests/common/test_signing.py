@@ -1,15 +1,19 @@
 """The run's signing key and the signed weights frame: owner-only key files kept across restarts, and a
-signature that fails on any change to the bytes, another key, another run, or none at all."""
+signature that fails on any change to the bytes (of a small message, and of the sub-goal model's 6.5 MB),
+another key, another run, the old SHA-512 frame, or none at all."""
 
+import hashlib
 import os
 import stat
 
 import numpy as np
 import pytest
 
-from common.codec import CodecError
+from common.codec import CodecError, encode_weights
+from common.models import ModelSettings, build_model
 from common.signing import (
     HEADER_BYTES,
+    MAGIC,
     MAX_SIGNED_BYTES,
     SignatureError,
     SigningKeyError,
@@ -18,6 +22,7 @@ from common.signing import (
     ensure_key_pair,
     public_key_path,
 )
+from common.weights import fingerprint, to_named_tensors
 
 MESSAGE = bytes(np.random.default_rng(0).integers(0, 256, 256, dtype=np.uint8))
 
@@ -60,6 +65,33 @@ def test_every_single_bit_flip_is_refused(tmp_path):
             verifier.verify(bytes(flipped))
         refused += 1
     assert refused == (HEADER_BYTES + len(MESSAGE)) * 8
+
+
+def test_a_byte_changed_anywhere_in_the_real_models_weights_is_refused(tmp_path):
+    model = build_model(ModelSettings(policy="subgoal"))
+    signed = WeightsSigner.for_run(tmp_path, "r1").sign(encode_weights(to_named_tensors(model, 3), "subgoal", fingerprint(model)))
+    verifier = WeightsVerifier.from_file(public_key_path(tmp_path), "r1")
+    assert len(signed) > 6_000_000 and verifier.verify(signed).nbytes == len(signed) - HEADER_BYTES
+    rng = np.random.default_rng(1)
+    # The header, the signature, the message's start (version, fingerprint), its last byte, and 20 bytes anywhere.
+    positions = [0, len(MAGIC), HEADER_BYTES, HEADER_BYTES + 40, len(signed) - 1, *rng.integers(0, len(signed), 20)]
+    for at in positions:
+        forged = bytearray(signed)
+        forged[at] ^= int(rng.integers(1, 256))
+        with pytest.raises(SignatureError):
+            verifier.verify(bytes(forged))
+    assert len(positions) == 25
+
+
+def test_the_old_frame_signed_over_sha512_is_refused(tmp_path):
+    """``LFW1``: the signature over the SHA-512 of the message under another context; it verifies no more."""
+    signer = WeightsSigner.for_run(tmp_path, "r1")
+    old = b"LFW1" + signer._key.sign(b"lfi/weights/v1\0r1\0" + hashlib.sha512(MESSAGE).digest()) + MESSAGE
+    verifier = WeightsVerifier.from_file(public_key_path(tmp_path), "r1")
+    with pytest.raises(SignatureError, match="no LFW2 signature header"):
+        verifier.verify(old)
+    with pytest.raises(SignatureError, match="does not verify"):
+        verifier.verify(MAGIC + old[len(MAGIC) :])  # the old signature in the new frame
 
 
 def test_unsigned_truncated_foreign_and_other_run_weights_are_refused(tmp_path):

@@ -1,5 +1,6 @@
-"""Weights as named tensors: an exact round trip through msgpack, and every kind of
-bad payload refused before the target model is touched."""
+"""Weights as named tensors: an exact round trip through msgpack (bfloat16 on the wire: within its rounding),
+loaded into the model's own parameters in place, and every kind of bad payload refused before the target model
+is touched."""
 
 import copy
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 
 from common.models import ModelSettings, build_model
-from common.weights import WeightsError, fingerprint, load_named_tensors, to_named_tensors
+from common.weights import MAX_ABS_WEIGHT, WeightsError, check_named_tensors, fingerprint, load_named_tensors, to_named_tensors
 
 SETTINGS = ModelSettings(policy="subgoal", frame_stack=2, frame_size=36, feature_dim=32, goal_dim=8, hidden=16)
 
@@ -54,6 +55,87 @@ def test_round_trip_keeps_integer_buffers_and_works_for_branched():
             p.add_(1.0)
     assert load_named_tensors(target, to_named_tensors(source, 0)) == 0
     assert_bitwise_equal(source.state_dict(), target.state_dict())
+
+
+def test_loading_copies_into_the_models_own_parameters_in_place():
+    source, target = model(0), model(1)
+    params = [(p, p.data_ptr()) for p in target.parameters()]
+    load_named_tensors(target, msgpack.unpackb(msgpack.packb(to_named_tensors(source, 2))))
+    assert [(p, p.data_ptr()) for p in target.parameters()] == params  # the same tensors, the same memory
+    assert all(p is q for (p, _), q in zip(params, target.parameters()))
+    assert_bitwise_equal(source.state_dict(), target.state_dict())
+    assert all(not p.grad_fn and p.requires_grad for p in target.parameters())  # still leaves autograd can train
+
+
+def test_checked_tensors_are_views_of_the_received_bytes():
+    wire = msgpack.packb(to_named_tensors(model(0), 2))
+    payload = msgpack.unpackb(wire)
+    checked = check_named_tensors(model(1), payload)
+    entry = payload["tensors"][0]
+    view = checked.tensors[entry["name"]]
+    assert view.untyped_storage().data_ptr() == np.frombuffer(entry["data"], np.uint8).ctypes.data  # no copy
+    assert checked.version == 2 and list(checked.tensors) == list(model(1).state_dict())
+
+
+def test_bf16_on_the_wire_halves_the_bytes_and_loads_within_its_rounding():
+    source = model(0, ModelSettings(**{**SETTINGS.__dict__, "policy": "branched"}))
+    source.register_buffer("steps_seen", torch.tensor([3, -4], dtype=torch.int64))
+    target = copy.deepcopy(source)
+    with torch.no_grad():
+        target.steps_seen.zero_()
+        for p in target.parameters():
+            p.add_(1.0)
+    full, narrow = to_named_tensors(source, 4), to_named_tensors(source, 4, bf16=True)
+    sizes = {t["name"]: (len(t["data"]), t["dtype"]) for t in narrow["tensors"]}
+    assert sizes["steps_seen"] == (16, "int64")  # only float32 is narrowed
+    assert all(dtype == "bfloat16" for name, (_, dtype) in sizes.items() if name != "steps_seen")
+    full_bytes, narrow_bytes = sum(len(t["data"]) for t in full["tensors"]), sum(n for n, _ in sizes.values())
+    assert narrow_bytes == (full_bytes - 16) // 2 + 16
+    assert load_named_tensors(target, msgpack.unpackb(msgpack.packb(narrow))) == 4
+    got, want = target.state_dict(), source.state_dict()
+    assert torch.equal(got["steps_seen"], want["steps_seen"])
+    worst = 0.0
+    for name, tensor in want.items():
+        if tensor.dtype == torch.float32:
+            assert got[name].dtype == torch.float32, name  # widened back
+            assert torch.equal(got[name], tensor.to(torch.bfloat16).float()), name  # exactly bf16's round to nearest
+            worst = max(worst, float(((got[name] - tensor).abs() / tensor.abs().clamp_min(1e-30)).max()))
+    assert 0 < worst <= 2**-8  # 8 significant bits: off by at most half a unit in the last one
+
+
+def test_only_float32_may_come_as_bf16():
+    source = model(0)
+    source.register_buffer("steps_seen", torch.tensor([3, -4], dtype=torch.int64))
+    payload = to_named_tensors(source, 1)
+    entry(payload, "steps_seen").update(dtype="bfloat16", data=bytes(4))
+    with pytest.raises(WeightsError, match="steps_seen.*dtype 'bfloat16', model has 'int64'"):
+        load_named_tensors(copy.deepcopy(source), payload)
+
+
+def test_bf16_weights_out_of_range_are_refused():
+    target = model(1)
+    before = snapshot(target)
+    for value in (np.nan, np.inf, -2e3):
+        payload = to_named_tensors(model(0), 3, bf16=True)
+        e = entry(payload, NAME)
+        data = torch.frombuffer(bytearray(e["data"]), dtype=torch.bfloat16)
+        data[5] = value
+        e["data"] = data.view(torch.uint8).numpy().tobytes()
+        with pytest.raises(WeightsError, match="bottom.net.0.weight.*(non-finite|magnitude)"):
+            load_named_tensors(target, payload)
+    assert_bitwise_equal(before, target.state_dict())
+
+
+def test_the_range_is_inclusive_and_checked_on_both_sides():
+    target = model(1)
+    for value, ok in ((MAX_ABS_WEIGHT, True), (-MAX_ABS_WEIGHT, True), (np.nextafter(np.float32(MAX_ABS_WEIGHT), np.float32(np.inf)), False), (-1.5e3, False)):
+        payload = to_named_tensors(model(0), 1)
+        poison(value)(payload)
+        if ok:
+            assert load_named_tensors(target, payload) == 1
+        else:
+            with pytest.raises(WeightsError, match="magnitude"):
+                load_named_tensors(target, payload)
 
 
 def test_fingerprint_depends_on_architecture_not_values():
@@ -132,6 +214,8 @@ def not_bytes(p):
         (truncate, "bottom.net.0.weight.*bytes"),
         (poison(np.nan), "bottom.net.0.weight.*non-finite"),
         (poison(np.inf), "bottom.net.0.weight.*non-finite"),
+        (poison(-np.inf), "bottom.net.0.weight.*non-finite"),
+        (poison(-5e3), "bottom.net.0.weight.*magnitude 5e\\+03"),
         (set_version(-1), "version"),
         (set_version(True), "version"),
         (set_version(1.0), "version"),

@@ -1,7 +1,8 @@
 """The actor's weight subscriber over a real router: it swaps in signed weights built for its model and
 refuses, each counted by reason, weights built for another architecture (by their fingerprint, before a
 tensor is read), weights not signed by the run's key or altered by one bit, versions too far ahead, and
-tensors out of range; after every refusal the policy drives the version it had."""
+tensors out of range; after every refusal the policy drives the version it had. Weights sent as bfloat16
+drive within its rounding, loaded into the policy's own parameters."""
 
 import numpy as np
 import pytest
@@ -9,12 +10,15 @@ import torch
 
 from common import keys
 from common.bus import open_session, put_reliable
-from common.codec import encode_weights
+from common.codec import WeightsMessage, decode_weights, encode_weights
 from common.models import ModelSettings, build_model
-from common.signing import WeightsSigner, public_key_path
+from common.signing import HEADER_BYTES, WeightsSigner, public_key_path
 from common.weights import fingerprint, to_named_tensors
 from services.actor.policies import LearnedPolicy
 from services.actor.weight_subscriber import WeightSubscriber
+from services.learner.learner import LearnerSettings
+from services.learner.service import LearnerService
+from services.learner.settings import ExperimentSettings, LearnerServiceSettings
 from zenoh_helpers import RouterThread, wait_until
 
 RUN = "weights-test"
@@ -45,14 +49,14 @@ def _deliver(router, subscriber: WeightSubscriber, policy: LearnedPolicy, data: 
     return subscriber.update(policy)
 
 
-def _weights(model, version: int, scale: float = 1.0) -> bytes:
-    """The unsigned weights message of ``model``'s parameters times ``scale``, as ``version``."""
+def _weights(model, version: int, scale: float = 1.0, bf16: bool = False) -> bytes:
+    """The unsigned weights message of ``model``'s parameters times ``scale``, as ``version`` (float32 as bfloat16 if ``bf16``)."""
     copy = build_model(model.settings)
     copy.load_state_dict(model.state_dict())
     with torch.no_grad():
         for p in copy.parameters():
             p.mul_(scale)
-    return encode_weights(to_named_tensors(copy, version), copy.settings.policy, fingerprint(copy))
+    return encode_weights(to_named_tensors(copy, version, bf16=bf16), copy.settings.policy, fingerprint(copy))
 
 
 def _same_weights(policy: LearnedPolicy, model) -> bool:
@@ -151,6 +155,49 @@ def test_weights_out_of_range_are_refused_at_load_and_not_taken_again(router, ru
         assert sub.refusals == {"tensors": 2} and policy.version == 0 and _same_weights(policy, model)
         assert _deliver(router, sub, policy, signer.sign(_weights(model, 3)))
         sub.close()
+
+
+def test_bf16_weights_drive_within_its_rounding_in_the_policys_own_parameters(router, run_dir, signer):
+    full = ModelSettings(policy="subgoal")
+    policy = LearnedPolicy(full)
+    model = build_model(full)
+    params = [(p, p.data_ptr()) for p in policy.model.parameters()]
+    with open_session(router.client_options()) as actor:
+        sub = WeightSubscriber(actor, RUN, "subgoal", key_path=public_key_path(run_dir))
+        narrow = signer.sign(_weights(model, 0, bf16=True))
+        assert len(narrow) < 0.51 * len(signer.sign(_weights(model, 0)))
+        with open_session(router.client_options()) as learner:
+            put_reliable(learner, keys.learner_weights(RUN), narrow)
+            assert wait_until(lambda: sub._pending is not None, timeout=5)
+        assert isinstance(sub._pending, WeightsMessage)  # signature checked and decoded off the actor's loop, before update
+        assert sub.update(policy) and policy.version == 0
+        for got, want in zip(policy.model.state_dict().values(), model.state_dict().values()):
+            assert got.dtype == torch.float32 and torch.equal(got, want.to(torch.bfloat16).float())
+        assert [(p, p.data_ptr()) for p in policy.model.parameters()] == params  # copied in place
+        assert not _deliver(router, sub, policy, signer.sign(_weights(model, 1, scale=1e6, bf16=True)))
+        assert sub.refusals == {"tensors": 1} and policy.version == 0
+        assert _deliver(router, sub, policy, signer.sign(_weights(model, 2)))  # float32 again: exact
+        assert policy.version == 2 and _same_weights(policy, model)
+        assert [(p, p.data_ptr()) for p in policy.model.parameters()] == params
+        sub.close()
+
+
+def test_a_learner_set_to_bf16_publishes_weights_that_actors_take(router, tmp_path):
+    experiment = ExperimentSettings(run=RUN, runs_dir=str(tmp_path), learner=LearnerSettings(threads=1))
+    with open_session(router.client_options()) as session, open_session(router.client_options()) as actor:
+        learner = LearnerService(session, LearnerServiceSettings(experiment=experiment, weights_bf16=True))
+        policy = LearnedPolicy(learner.learner.model.settings)
+        sub = WeightSubscriber(actor, RUN, learner.s.policy, key_path=public_key_path(learner.run_dir))
+        learner.learner.publish()
+        learner.publish_weights()
+        assert learner.weights_bytes is not None
+        tensors = decode_weights(learner.weights_bytes[HEADER_BYTES:]).payload["tensors"]
+        assert {t["dtype"] for t in tensors} == {"bfloat16"} and len(learner.weights_bytes) < 3.3e6  # 6.5 MB as float32
+        assert wait_until(lambda: sub._pending is not None, timeout=5) and sub.update(policy) and policy.version == 0
+        for got, want in zip(policy.model.state_dict().values(), learner.learner.model.state_dict().values()):
+            assert torch.equal(got, want.to(torch.bfloat16).float())
+        sub.close()
+        learner.close()
 
 
 def test_no_public_key_yet_refuses_weights_until_the_learner_has_made_it(router, tmp_path):
