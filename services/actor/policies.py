@@ -223,13 +223,15 @@ def probe_problem(model) -> str | None:
     device = next(model.parameters()).device
     frames, frame_of, speed, command = (t.to(device) for t in _probe_inputs(s.frame_stack, s.frame_size, s.n_commands))
     was_training = model.training
-    model.eval()
+    if was_training:  # a walk over every module each way: skipped for an actor's model, always in eval mode
+        model.eval()
     try:
         with torch.no_grad():
             state = model.encoder.with_speed(model.encoder.image_features(frames)[frame_of], speed)
             outputs = model.outputs_from(state, command)
     finally:
-        model.train(was_training)
+        if was_training:
+            model.train()
     names = ("steer", "brake logit", "sub-goal", "goal embedding")
     bad = [name for name, out in zip(names, outputs) if not bool(torch.isfinite(out).all())]
     return f"its {' and '.join(bad)} output is not finite on the probe inputs" if bad else None
