@@ -23,7 +23,6 @@ read back from the measured yaw rate.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import TYPE_CHECKING
 
@@ -123,27 +122,34 @@ def _recovery_fails(f: Features, s: DangerSettings, dt: float, policy_steps: int
             excursion = jump + drift * (i + 1) if i < excursion_steps else 0.0
             wheel = _clip(held + excursion, f.max_steering)
         else:
-            shown = dataclasses.replace(f, lateral_offset=lateral, heading_error=heading_error)
-            wheel = expert.steer(shown) * f.max_steering
-        for _ in range(substeps):
-            lateral, heading_error = _bicycle_step(f, lateral, heading_error, wheel, h)
-            if not lo <= lateral <= hi:
-                return "departure"
-            if not side_lo <= lateral <= side_hi:
-                return "collision"
+            wheel = expert.steer_at(f, lateral, heading_error) * f.max_steering
+        lateral, heading_error, why = _bicycle_steps(f, lateral, heading_error, wheel, h, substeps, (lo, hi), (side_lo, side_hi))
+        if why is not None:
+            return why
     return None
 
 
-def _bicycle_step(f: Features, lateral: float, heading_error: float, wheel: float, h: float) -> tuple[float, float]:
-    """One Euler step of the kinematic bicycle in the lane's frame (lateral grows rightwards), at constant speed
-    along a lane of constant curvature; the position moves before the heading turns, as in highway-env."""
-    beta = math.atan(0.5 * math.tan(wheel))
-    v = f.speed
-    course = heading_error + beta
-    along = v * math.cos(course) / max(1e-3, 1.0 - f.curvature * lateral)
-    lateral += v * math.sin(course) * h
-    heading_error += (v * math.sin(beta) / max(f.wheelbase_half, 1e-3) - f.curvature * along) * h
-    return lateral, heading_error
+def _bicycle_steps(
+    f: Features, lateral: float, heading_error: float, wheel: float, h: float, n: int, road: tuple[float, float], side: tuple[float, float]
+) -> tuple[float, float, str | None]:
+    """`n` Euler steps of `h` s of the kinematic bicycle at one wheel angle, in the lane's frame (lateral grows
+    rightwards), at constant speed along a lane of constant curvature; the position moves before the heading
+    turns, as in highway-env. The lateral offset and heading error after them, and why the path failed on the
+    way: "departure" past `road` (the lowest and highest lateral offset), "collision" past `side`; else None."""
+    (lo, hi), (side_lo, side_hi) = road, side
+    v, curvature = f.speed, f.curvature
+    beta = math.atan(0.5 * math.tan(wheel))  # the slip angle and the body's yaw rate hold for the whole wheel angle
+    yaw_rate = v * math.sin(beta) / max(f.wheelbase_half, 1e-3)
+    for _ in range(n):
+        course = heading_error + beta
+        along = v * math.cos(course) / max(1e-3, 1.0 - curvature * lateral)
+        lateral += v * math.sin(course) * h
+        heading_error += (yaw_rate - curvature * along) * h
+        if not lo <= lateral <= hi:
+            return lateral, heading_error, "departure"
+        if not side_lo <= lateral <= side_hi:
+            return lateral, heading_error, "collision"
+    return lateral, heading_error, None
 
 
 def _clip(x: float, limit: float) -> float:

@@ -27,23 +27,34 @@ class Expert:
         return np.array([self.steer(f), self.brake(f)], dtype=np.float32)
 
     def steer(self, f: Features) -> float:
+        return self.steer_at(f, f.lateral_offset, f.heading_error)
+
+    def steer_at(self, f: Features, lateral_offset: float, heading_error: float) -> float:
+        """`steer` with the car at ``lateral_offset`` and ``heading_error`` instead of `f`'s (a predicted
+        state of the danger judgement, services/overseer/danger.py), the rest of `f` as it is."""
         s = self.settings
         speed = max(f.speed, 1.0)
-        lateral_speed_command = -s.kp_lateral * f.lateral_offset
-        heading_command = math.asin(float(np.clip(lateral_speed_command / speed, -1.0, 1.0)))
-        heading_command = float(np.clip(heading_command, -s.max_heading_command, s.max_heading_command))
+        lateral_speed_command = -s.kp_lateral * lateral_offset
+        heading_command = math.asin(_clip(lateral_speed_command / speed, -1.0, 1.0))
+        heading_command = _clip(heading_command, -s.max_heading_command, s.max_heading_command)
         # In a steady turn the body points outside the direction of motion by the slip
         # angle; aim the body there, or the car settles off-centre in every curve.
-        steady_slip = math.asin(float(np.clip(f.wheelbase_half * f.curvature, -1.0, 1.0)))
+        steady_slip = math.asin(_clip(f.wheelbase_half * f.curvature, -1.0, 1.0))
         heading_reference = f.curvature * speed * s.tau_pursuit + heading_command - steady_slip
-        heading_rate_command = s.kp_heading * wrap_angle(heading_reference - f.heading_error)
+        heading_rate_command = s.kp_heading * wrap_angle(heading_reference - heading_error)
         # Feed-forward for following the curve itself: yaw rate = curvature × speed.
         heading_rate_command += f.curvature * speed
-        slip = math.asin(float(np.clip(f.wheelbase_half / speed * heading_rate_command, -1.0, 1.0)))
+        slip = math.asin(_clip(f.wheelbase_half / speed * heading_rate_command, -1.0, 1.0))
         wheel_angle = math.atan(2 * math.tan(slip))
-        return float(np.clip(wheel_angle / f.max_steering, -1.0, 1.0))
+        return _clip(wheel_angle / f.max_steering, -1.0, 1.0)
 
     def brake(self, f: Features) -> float:
         s = self.settings
         too_close = f.gap < s.brake_gap_m + s.brake_headway_s * f.speed
         return 1.0 if (f.ttc < s.brake_ttc_s or too_close) else 0.0
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``float(np.clip(x, lo, hi))`` for one float, NaN kept, at a fraction of its cost (the danger
+    judgement steers the expert some fifty times a step)."""
+    return float(lo if x < lo else hi if x > hi else x)

@@ -1,8 +1,13 @@
 """The delay-aware danger judgement p_c (services/overseer/danger.py): hand-made features,
-and a slide in a real highway-env bend that the expert can only save if it reacts at once."""
+a slide in a real highway-env bend that the expert can only save if it reacts at once, and
+judgements recorded before the judgement was made five times cheaper, made again to the bit."""
 
 import dataclasses
+import importlib.util
+import json
 import math
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +17,7 @@ from common.oversight import DangerSettings, DelaySettings
 from common.world import WorldSettings
 from services.actor.highway import DrivingEnv
 from services.overseer.danger import bend_wheel_angle, current_wheel_angle, judge_danger
-from services.overseer.expert import Expert
+from services.overseer.expert import Expert, _clip
 
 DT = 0.2
 HELD = DangerSettings(policy_jerk_mps3=0.0, policy_bend_error=0.0)
@@ -209,3 +214,43 @@ def test_a_slide_the_old_look_ahead_let_through_departs_unless_the_expert_reacts
     # delay (the policy steering on for 3 more steps) it is too late
     assert slide_in_a_bend(policy_steps=0)[1] is None
     assert slide_in_a_bend(policy_steps=steps)[1] == "departure"
+
+
+# -- the fast judgement is the same function --------------------------------------------------
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+_spec = importlib.util.spec_from_file_location("make_danger_judgements", DATA / "make_danger_judgements.py")
+recorder = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(recorder)
+RECORDED = json.loads((DATA / "danger_judgements.json").read_text())
+
+
+def test_the_judgements_recorded_before_the_rewrite_are_made_to_the_bit():
+    """800 made-up steps (car and truck profiles, straight and in bends, safe and not) judged
+    by the code of commit d908a8d: the same reasons, the expert's very action and steering."""
+    now = recorder.judgements(recorder.made_up_steps())
+    assert len(now) == len(RECORDED) == 800
+    assert sum(j[2] is None for j in RECORDED) > 150 and {j[2] for j in RECORDED} == {None, "departure", "collision"}
+    assert now == RECORDED
+
+
+@pytest.mark.parametrize("x", [-2.0, -1.0, -0.5, -0.0, 0.0, 0.25, 1.0, 3.5, -math.inf, math.inf, 2, -3])
+def test_the_expert_clips_as_numpy_does(x):
+    assert _clip(x, -1.0, 1.0) == float(np.clip(x, -1.0, 1.0)) and type(_clip(x, -1.0, 1.0)) is float
+    assert math.isnan(_clip(math.nan, -1.0, 1.0))
+
+
+def test_a_judgement_costs_a_tenth_of_a_millisecond():
+    """The overseer judges every step of every actor inside the verdict's round trip: the least of
+    five timings of 100 made-up steps, on the car profile (the code of d908a8d took 0.4 ms a step)."""
+    steps = [Features(**d) for d in recorder.made_up_steps(100)]
+    s, expert = DangerSettings(), Expert()
+
+    def judge_all() -> float:
+        start = time.perf_counter()
+        for f in steps:
+            judge_danger(f, s, DT, 3, expert)
+            expert.act(f)
+        return (time.perf_counter() - start) / len(steps)
+
+    assert min(judge_all() for _ in range(5)) < 0.15e-3
