@@ -61,12 +61,13 @@ def validate_action(action) -> np.ndarray:
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (ACTION_SIZE,):
         raise ActionError(f"action must have shape (2,) = [steer, brake], got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ActionError(f"action has non-finite values: {a.tolist()}")
-    if not -1.0 <= a[STEER] <= 1.0:
-        raise ActionError(f"steer {a[STEER]} outside [-1, 1]")
-    if a[BRAKE] not in (0.0, 1.0):
-        raise ActionError(f"brake {a[BRAKE]} is not 0 or 1")
+    values = a.tolist()  # two Python floats: checked without a numpy call each (it runs several times a step)
+    if not (math.isfinite(values[STEER]) and math.isfinite(values[BRAKE])):
+        raise ActionError(f"action has non-finite values: {values}")
+    if not -1.0 <= values[STEER] <= 1.0:
+        raise ActionError(f"steer {values[STEER]} outside [-1, 1]")
+    if values[BRAKE] not in (0.0, 1.0):
+        raise ActionError(f"brake {values[BRAKE]} is not 0 or 1")
     return a.astype(np.float32)
 
 

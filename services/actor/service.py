@@ -45,7 +45,7 @@ import zenoh
 
 from common import keys
 from common.backends import backend_kind
-from common.bus import STATE_PRIORITY, AliveEvent, declare_alive, put_latest, put_reliable, watch_alive
+from common.bus import STATE_PRIORITY, AliveEvent, declare_alive, latest_publisher, put_latest, put_reliable, watch_alive
 from common.codec import (
     CameraMessage,
     CodecError,
@@ -100,7 +100,7 @@ RESEND_MAX_S = 4.0
 class BusOverseerLink:
     """The overseer at the other end of the bus; see the module docstring.
 
-    States go out without waiting (`common.bus.put_latest`, their own priority, express):
+    States go out without waiting (a `common.bus.latest_publisher`, their own priority, express):
     no slow subscriber can hold the actor up, and in lockstep a state or verdict that is
     lost is made good by sending the state again (`LinkSettings.resend_s`, doubling); the
     overseer answers a state it has judged with the same verdict. A vehicle with a
@@ -128,6 +128,7 @@ class BusOverseerLink:
         self._newest: Verdict | None = None
         self._heard_at = time.monotonic()
         self._inbox: queue.Queue = queue.Queue()
+        self._publisher = latest_publisher(session, self.state_key, express=True, priority=STATE_PRIORITY)
         self._subscriber = session.declare_subscriber(keys.overseer_command(run, actor_id), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -156,7 +157,7 @@ class BusOverseerLink:
 
     def _put(self) -> None:
         # Never waits: the control loop (real time) and a lockstep step (which sends again) both go on.
-        put_latest(self.session, self.state_key, self._payload, express=True, priority=STATE_PRIORITY)
+        self._publisher.put(self._payload)
 
     def _next(self, timeout: float) -> Verdict | None:
         """The next valid verdict from the queue, or None if none came within `timeout`."""
@@ -225,6 +226,7 @@ class BusOverseerLink:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+        self._publisher.undeclare()
 
 
 class Telemetry:

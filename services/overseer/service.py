@@ -2,8 +2,8 @@
 
 It subscribes to ``lfi/<run>/actor/*/state``, runs the pure `Overseer` on each state
 (the same per-vehicle decision as in one process) and puts the verdict for that step on
-``lfi/<run>/overseer/<actor>/command`` with `common.bus.put_safety` (its own priority,
-sent at once, never held up by a slow subscriber such as a paused monitor). A state
+``lfi/<run>/overseer/<actor>/command`` through a `common.bus.safety_publisher` (its own
+priority, sent at once, never held up by a slow subscriber such as a paused monitor). A state
 message that fails validation is logged with its key, counted and dropped.
 An actor may ask for a demonstration step (``extra["demonstrate"] = 1``: iteration 0's
 expert driving); the expert then drives that step whatever the danger.
@@ -43,7 +43,7 @@ from typing import cast
 import zenoh
 
 from common import keys
-from common.bus import declare_alive, put_latest, put_safety, watch_alive
+from common.bus import declare_alive, put_latest, safety_publisher, watch_alive
 from common.codec import CodecError, StateMessage, decode_state, encode_metrics, encode_verdict
 from common.oversight import OverseerSettings
 from common.roster import Roster, RosterSettings
@@ -116,6 +116,8 @@ class OverseerService:
         self.roster = Roster(roster)
         self.inbox = StateInbox(capacity=4 * self.roster.settings.max_actors)
         self._latest: dict[str, _Latest] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        """Each admitted actor's verdict publisher, declared at its first verdict and undeclared when it is forgotten."""
         self._warn_window, self._warned, self._unwarned = 0.0, 0, 0
         self._token = declare_alive(session, run, "overseer", overseer_id)
         offer = self.inbox.offer
@@ -176,13 +178,19 @@ class OverseerService:
         self.counters.takeover_verdicts += verdict.takeover
 
     def close(self) -> None:
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._publishers.clear()
         self._subscriber.undeclare()
         self._alive.close()
         self._token.undeclare()
 
     # -- internals ---------------------------------------------------------------------
     def _put(self, actor_id: str, payload: bytes) -> None:
-        put_safety(self.session, keys.overseer_command(self.run_name, actor_id), payload)
+        publisher = self._publishers.get(actor_id)
+        if publisher is None:
+            publisher = self._publishers[actor_id] = safety_publisher(self.session, keys.overseer_command(self.run_name, actor_id))
+        publisher.put(payload)
 
     def _answer_again(self, actor_id: str, state: StateMessage, now: float) -> bool:
         """A state already judged (sent again: its verdict was lost, or the state was): put the same verdict again."""
@@ -219,6 +227,9 @@ class OverseerService:
         for actor_id in self.roster.gone():
             self.overseer.forget(actor_id)
             self._latest.pop(actor_id, None)
+            publisher = self._publishers.pop(actor_id, None)
+            if publisher is not None:
+                publisher.undeclare()
             self.inbox.discard(keys.actor_state(self.run_name, actor_id))
 
     def _warn(self, message: str, *args) -> None:

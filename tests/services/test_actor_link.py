@@ -9,9 +9,10 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from common import keys
-from common.bus import open_session
+from common.bus import STATE_PRIORITY, open_session
 from fault_helpers import BASE
 from services.actor.service import BusOverseerLink, OverseerSilent, Stopped
 from services.actor.settings import LinkSettings
@@ -33,6 +34,12 @@ def test_a_state_without_a_verdict_is_sent_again_doubling_and_the_link_gives_up_
         with caplog.at_level(logging.WARNING), pytest.raises(OverseerSilent, match=r"no verdict for episode 0 step 1 in 2 s, its state sent 4 times"):
             link.receive(0, 1)
         took = time.monotonic() - start
+        publisher = link._publisher  # the states, first and sent again, all through one publisher: the states' QoS
+        assert (str(publisher.key_expr), publisher.priority, publisher.congestion_control) == (
+            keys.actor_state(RUN, "car-0"),
+            STATE_PRIORITY,
+            zenoh.CongestionControl.DROP,
+        )
         link.close()
         sub.undeclare()
     gaps = [b - a for a, b in zip(seen, seen[1:])]

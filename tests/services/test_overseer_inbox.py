@@ -9,9 +9,10 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from common import keys
-from common.bus import declare_alive, open_session, put_latest
+from common.bus import SAFETY_PRIORITY, declare_alive, open_session, put_latest
 from common.codec import decode_verdict, encode_state
 from common.roster import RosterSettings
 from fault_helpers import BASE
@@ -110,3 +111,24 @@ def test_a_state_sent_again_gets_the_same_verdict_and_a_watchdog_gets_heartbeats
     assert wait_until(lambda: got.qsize() > 0, timeout=0.5) is False
     token.undeclare()
     assert wait_until(lambda: "truck-0" not in service.roster, timeout=5) and service.counters.heartbeats >= 8
+
+
+def test_each_live_actor_has_one_verdict_publisher_with_the_safety_qos_until_it_is_forgotten(overseer):
+    """Verdicts go out through a publisher per actor (declared once: Zenoh resolves the key and route once),
+    with the safety messages' priority and congestion control; an actor whose token goes takes its publisher with it."""
+    service, client, got = overseer
+    tokens = {a: declare_alive(client, RUN, "actor", a) for a in ("truck-0", "truck-1", "truck-2")}
+    for a in tokens:
+        assert wait_until(lambda a=a: (put_latest(client, keys.actor_state(RUN, a), state(a, 1)), a in service._publishers)[1], timeout=10)
+    for step in range(2, 12):  # many verdicts each, still one publisher each
+        for a in tokens:
+            put_latest(client, keys.actor_state(RUN, a), state(a, step))
+        time.sleep(0.02)
+    assert wait_until(lambda: service.counters.verdicts >= 3 * 11 - 3, timeout=10) and len(service._publishers) == 3
+    publisher = service._publishers["truck-0"]
+    assert (publisher.priority, publisher.congestion_control) == (SAFETY_PRIORITY, zenoh.CongestionControl.DROP)
+    assert str(publisher.key_expr) == keys.overseer_command(RUN, "truck-0")
+    assert first(got, 11)[1].step == 11  # what truck-0's subscriber heard came through it
+    for a in ("truck-1", "truck-2"):
+        tokens.pop(a).undeclare()
+    assert wait_until(lambda: set(service._publishers) == {"truck-0"}, timeout=10)
