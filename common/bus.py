@@ -34,7 +34,7 @@ import queue
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, TypedDict
 
 import typer
 import zenoh
@@ -208,8 +208,15 @@ SAFETY_PRIORITY = zenoh.Priority.REAL_TIME
 """The priority of verdicts and e-stops, and of nothing else: Zenoh queues each priority apart, so
 no bulk message (segments, weights, frames) and no blocking put shares their queue."""
 
-_SAFETY = {"congestion_control": zenoh.CongestionControl.DROP, "priority": SAFETY_PRIORITY, "express": True}
-"""How a safety message goes: its own priority, sent at once, never waiting (`put_safety`)."""
+
+class _QoS(TypedDict):
+    congestion_control: zenoh.CongestionControl
+    priority: zenoh.Priority
+    express: bool
+
+
+_SAFETY: _QoS = {"congestion_control": zenoh.CongestionControl.DROP, "priority": SAFETY_PRIORITY, "express": True}
+"""How a safety message goes: its own priority, sent at once, never waiting (`put_safety`, `safety_publisher`)."""
 
 
 def put_safety(session: zenoh.Session, key: str, payload: bytes) -> None:
