@@ -25,7 +25,10 @@ The pure `Actor` loop drives; this module connects it to the bus:
   brake. When the last overseer's liveliness token goes, a vehicle with a watchdog
   brakes at once (`Vehicle.fault`) rather than wait out its watchdog.
 - `PhaseProgress` puts the phase's progress (steps, steps/s, takeovers, at the end the
-  verdict round trip) on ``actor/<id>/metrics`` for `lfi up`, `lfi bench` and the monitor.
+  verdict round trip) on ``actor/<id>/metrics`` for `lfi up`, `lfi bench` and the monitor;
+  the same key carries, timed by this host's clock, the start of each takeover while the
+  policy drives and each swap of weights (the ``takeover`` and ``swapped`` events of
+  common/latency.py), never waiting to send them.
 
 Seeds follow the in-process experiment exactly (demonstration: the actor's seed;
 iteration i: `iteration_seed(seed, i)`), so one actor on the bus collects what
@@ -43,7 +46,7 @@ from pathlib import Path
 
 import zenoh
 
-from common import keys
+from common import keys, latency
 from common.backends import backend_kind
 from common.bus import STATE_PRIORITY, AliveEvent, declare_alive, put_latest, put_reliable, watch_alive
 from common.codec import (
@@ -58,12 +61,13 @@ from common.codec import (
     decode_verdict,
     encode_ack,
     encode_camera,
+    encode_metrics,
     encode_report,
     encode_road,
     encode_state,
 )
 from common.collection import BacktrackSettings
-from common.driving import Features, Verdict
+from common.driving import DRIVER_EXPERT, DRIVER_POLICY, Features, Verdict
 from common.models import ModelSettings
 from common.oversight import overseer_profile
 from common.seeding import demonstration_seed, iteration_seed
@@ -454,10 +458,16 @@ class ActorService:
         self.policy.track_subgoals(schedule.k)
         self.link.extra = {}
         progress = PhaseProgress(self.session, s.run, s.actor_id, schedule.iteration, schedule.phase)
+        previous = (-1, DRIVER_POLICY)  # (episode, driver) of the step before
 
         def on_step(info: dict) -> None:
+            nonlocal previous
             self.telemetry.on_step(vehicle, info)
             progress.on_step(actor.metrics)
+            step = info["step"]
+            if step.driver == DRIVER_EXPERT and previous != (vehicle.episode, DRIVER_EXPERT) and not demonstrating:
+                self._say(latency.takeover(vehicle.episode, step.step, time.time()))
+            previous = (vehicle.episode, step.driver)
 
         actor = Actor(
             s.actor_id,
@@ -574,11 +584,16 @@ class ActorService:
         self._token.undeclare()
 
     def _between_steps(self) -> None:
-        self.weights.update(self.policy)
+        if self.weights.update(self.policy):
+            self._say(latency.swapped(self.policy.version, time.time()))
         self.link.policy_version = self.policy.version  # also after the policy gave up a version that failed
         # The distance of the step just taken travels with the next step's state.
         subgoals = self.policy.subgoals
         self.link.extra = {} if subgoals is None or subgoals.latest is None else {"subgoal_distance": subgoals.latest}
+
+    def _say(self, values: dict) -> None:
+        """A latency event (common/latency.py) on this actor's metrics key; never waits (dropped under congestion)."""
+        put_latest(self.session, keys.metrics(self.settings.run, "actor", self.settings.actor_id), encode_metrics("actor", self.settings.actor_id, values))
 
     def _wait_for_version(self, version: int) -> None:
         asked = 0.0

@@ -16,7 +16,11 @@ Prints one table per measurement (numbers go into the README):
 7. the codec: µs per decode and encode, and MB/s, of a step's state, a 100-step segment
    of 84x84 frames and the sub-goal model's weights.
 8. training samples/s per policy and trunk, fp32 against bf16 in the same run
-   (`services.learner.throughput`), on the CPU or a GPU.
+   (`services.learner.throughput`), on the CPU or a GPU;
+9. the async schedule's takeover-to-weights latency: a real async cluster of two actors
+   with the learner's defaults (but a shorter behaviour cloning) drives ``--async-seconds``;
+   for every takeover whose weights reached both actors meanwhile, p50/p90/max of the
+   total and its parts (common/latency.py).
 
 Everything runs on this machine over loopback, with real processes where the system has
 them. The policy is an untrained sub-goal network (inference costs the same).
@@ -24,6 +28,7 @@ them. The policy is an untrained sub-goal network (inference costs the same).
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import os
@@ -38,6 +43,7 @@ from typing import Any
 
 import typer
 
+from common import latency
 from common.options import settings_command
 from common.policy_kind import PolicyKind
 from common.settings import flag
@@ -52,11 +58,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _percentile(values: list[float], q: float) -> float:
-    values = sorted(values)
-    return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
 
 
 # -- 0: the world alone ------------------------------------------------------------------------
@@ -169,6 +170,76 @@ def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = Fa
     return {"actors": out, "aggregate_steps_per_s": sum(a["steps"] for a in out) / max(a["seconds"] for a in out)}
 
 
+# -- 9: takeover-to-weights latency, async ---------------------------------------------------
+
+ASYNC_ACTORS = 2
+"""Actors of the async latency cluster: as many as `lfi up` starts."""
+ASYNC_WARM_UP = ("--bc-minutes", "1", "--bc-steps", "100")
+"""The latency cluster's behaviour cloning: a policy past its first steps in a bench's time (the defaults take minutes here)."""
+
+
+def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> dict:
+    """A real async cluster (router, learner, overseer, `ASYNC_ACTORS` actors; the learner's defaults but a
+    shorter behaviour cloning, `ASYNC_WARM_UP`, and `learner_options`): the latency of every takeover of its first `seconds`
+    of async driving that reached every actor's weights by then (common/latency.py), joined from the
+    events the services put on their metrics keys."""
+    from common import keys
+    from common.bus import ZenohOptions
+    from common.codec import CodecError, decode_metrics
+    from services.lab.cluster import Cluster
+    from services.lab.credentials import make_secrets
+
+    events: list[latency.Event] = []
+
+    def on_metrics(sample) -> None:  # on a Zenoh thread: decode and append
+        try:
+            m = decode_metrics(sample.payload.to_bytes())
+        except CodecError:
+            return
+        event = latency.parse(m.role, m.id, m.values)
+        if event is not None:
+            events.append(event)
+
+    ids = [f"car-{i}" for i in range(ASYNC_ACTORS)]
+    with tempfile.TemporaryDirectory() as d, Cluster("bench", Path(d) / "logs", cwd=ROOT) as c:
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        secrets = make_secrets("bench", Path(d) / "secrets", ids)
+
+        def login(user: str) -> list[str]:
+            return ["--credentials", str(secrets.credentials_file(user))]
+
+        c.start("router", "router", "--listen", endpoint, "--secrets", str(secrets.root), stop_last=True)
+        joined = c.join(ZenohOptions(connect=[endpoint], credentials=login("monitor")[1]), router="router")
+        joined.declare_subscriber(keys.all_metrics("bench"), on_metrics)
+        common = ["--run", "bench", "--connect", endpoint]
+        c.start(
+            "learner", "learner", *common, "--runs-dir", d, "--scenario", scenario, "--schedule", "async", "--iterations", "1000000",
+            *ASYNC_WARM_UP, "--min-actors", str(ASYNC_ACTORS), *login("learner"), *learner_options,
+        )  # fmt: skip
+        c.start("overseer", "overseer", *common, *login("overseer"))
+        for i, ident in enumerate(ids):
+            c.start(f"actor-{i}", "actor", *common, *login(ident), "--runs-dir", d, "--id", ident, "--seed", str(i), "--scenario", scenario)
+        _until(c, lambda: any(isinstance(e, latency.Published) for e in events), 600, "version 0")  # the async schedule starts with it
+        start = time.monotonic()
+        _until(c, lambda: time.monotonic() - start >= seconds, seconds + 60, "the end")
+        taken = list(events)
+    latencies, pending = latency.join(taken, ids)
+    versions = {e.version for e in taken if isinstance(e, latency.Published)}
+    records = [dataclasses.asdict(t) for t in latencies]
+    return {"seconds": seconds, "takeovers": len(latencies), "pending": pending, "versions": len(versions), **latency.summarize(latencies), "records": records}
+
+
+def _until(c, done, timeout: float, what: str) -> None:
+    """Wait for `done()`; raise if a service of `c` ends first or `timeout` passes."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        for name, _ in c.exited():
+            raise c.died(name)
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"async latency: no {what} in {timeout:.0f} s:\n{c.tail('learner', 30)}")
+        time.sleep(0.2)
+
+
 # -- 2: weight propagation -------------------------------------------------------------------
 
 
@@ -244,7 +315,13 @@ def weight_propagation(actors: int, versions: int = 20) -> dict:
                     r = json.loads(line)
                     landed.setdefault(r["version"], []).append(r["t"])
         latencies = [1e3 * (max(ts) - put_at[v]) for v, ts in landed.items() if len(ts) == actors]
-        return {"actors": actors, "versions": len(latencies), "mb": size / 1e6, "p50_ms": _percentile(latencies, 0.5), "p99_ms": _percentile(latencies, 0.99)}
+        return {
+            "actors": actors,
+            "versions": len(latencies),
+            "mb": size / 1e6,
+            "p50_ms": latency.percentile(latencies, 0.5),
+            "p99_ms": latency.percentile(latencies, 0.99),
+        }
     finally:
         for p in probes:
             if p.poll() is None:
@@ -405,6 +482,8 @@ class BenchPart(enum.StrEnum):
     """(7) the codec."""
     train = "train"
     """(8) training samples/s per policy and trunk, fp32 against bf16."""
+    async_ = "async"
+    """(9) takeover → weights trained on it in every actor, in the async schedule."""
 
 
 @dataclass
@@ -418,13 +497,19 @@ class BenchSettings:
     out: str | None = None
     """Also write the results as JSON here."""
     parts: list[BenchPart] = field(default_factory=lambda: list(BenchPart), metadata=flag("only"))
-    """Run only these parts (repeatable): env, stack, weights, ingest, scaling, monitor, codec, train."""
+    """Run only these parts (repeatable): env, stack, weights, ingest, scaling, monitor, codec, train, async."""
     device: str = "cpu"
     """train: where the learner trains (cpu, cuda, auto)."""
     seconds: float = 10.0
     """train: timed training per policy and trunk, s."""
     threads: int = 2
     """train: torch CPU threads."""
+    async_s: float = field(default=120.0, metadata=flag("async-seconds"))
+    """async: seconds of async driving measured, from the first version on."""
+    publish_every: int | None = None
+    """async: the learner's --publish-every (default: its own)."""
+    publish_interval_s: float | None = field(default=None, metadata=flag("publish-interval"))
+    """async: the learner's --publish-interval, s (default: its own)."""
 
 
 @settings_command(BenchSettings)
@@ -507,6 +592,21 @@ def run_bench(settings: BenchSettings) -> None:
         for row in train_throughput(device, seconds, threads=threads):
             results[f"train/{row['policy']}/{row['trunk']}"] = row
             typer.echo(format_row(row))
+    if "async" in parts:
+        options = [*(["--publish-every", str(settings.publish_every)] if settings.publish_every is not None else [])]
+        options += ["--publish-interval", str(settings.publish_interval_s)] if settings.publish_interval_s is not None else []
+        typer.echo(
+            f"\n(9) takeover -> weights trained on it swapped in every actor, async schedule, {ASYNC_ACTORS} actors, {scenarios[0]}, {settings.async_s:.0f} s"
+        )
+        a = async_latency(scenarios[0], settings.async_s, options)
+        results["async"] = a
+        typer.echo(
+            f"learner options: {' '.join(options) or 'its defaults'}; {a['versions']} versions; {a['takeovers']} takeovers arrived, {a['pending']} on their way"
+        )
+        typer.echo("part | p50 s | p90 s | max s")
+        for name in latency.PARTS:
+            q = a[name]
+            typer.echo(f"{latency.LABELS[name]} | {q['p50']:.2f} | {q['p90']:.2f} | {q['max']:.2f}")
     if out:
         Path(out).write_text(json.dumps(results, indent=2))
 

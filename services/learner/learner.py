@@ -117,25 +117,36 @@ class Learner:
         """A segment reached the store another way (the bus's ingest server): sample it from the next step on."""
         self._sampler_stale |= added
 
-    def train(self, steps: int, progress_every: int = 200, between_steps=None, on_step=None) -> dict[str, float]:
-        """`steps` gradient steps; returns the mean of each loss term, plus samples/s.
+    def train(self, steps: int, progress_every: int = 200, between_steps=None, on_step=None, on_refresh=None, max_s: float | None = None) -> dict[str, float]:
+        """`steps` gradient steps (fewer with `max_s`); returns the mean of each loss term, plus samples/s.
 
         `between_steps` is called before each step (a service answers the bus there);
-        `on_step(i, terms)` after step i (1-based) with its loss terms (a loss curve's hook)."""
+        `on_refresh()` when a step is about to draw from a sampler rebuilt over new segments;
+        `on_step(i, terms)` after step i (1-based) with its loss terms (a loss curve's hook).
+        With `max_s`, no step starts once that many seconds have passed (the first always
+        does): the steps not taken are exactly the next call's first ones, so splitting a
+        round into calls trains the same weights (`gradient_steps` counts what was done)."""
         torch.set_num_threads(self.settings.threads)  # an actor in this process may have changed it
         sums: dict[str, float] = {}
         start = time.perf_counter()
         batches = None
+        done = 0
         try:
             for i in range(1, steps + 1):
+                if max_s is not None and i > 1 and time.perf_counter() - start >= max_s:
+                    break
                 if between_steps is not None:
                     between_steps()
-                if self._refresh_sampler() and batches is not None:
-                    batches.close()  # drawn from the old sampler: rewound, and drawn again from the new one
-                    batches = None
+                if self._refresh_sampler():
+                    if batches is not None:
+                        batches.close()  # drawn from the old sampler: rewound, and drawn again from the new one
+                        batches = None
+                    if on_refresh is not None:
+                        on_refresh()
                 if batches is None and self.settings.prefetch:
                     batches = self._prefetcher(steps - i + 1)
                 terms = self._train_on(self._draw() if batches is None else batches.next())
+                done = i
                 for name, value in terms.items():
                     sums[name] = sums.get(name, 0.0) + value
                 if on_step is not None:
@@ -146,9 +157,9 @@ class Learner:
         finally:
             if batches is not None:
                 batches.close()
-        means = {name: total / max(steps, 1) for name, total in sums.items()}
+        means = {name: total / max(done, 1) for name, total in sums.items()}
         elapsed = time.perf_counter() - start
-        means["samples_per_s"] = steps * self.settings.batch_size / elapsed if elapsed > 0 else 0.0
+        means["samples_per_s"] = done * self.settings.batch_size / elapsed if elapsed > 0 else 0.0
         means["train_s"] = elapsed
         self.last_terms = means
         return means

@@ -27,8 +27,12 @@ Two schedules. ``sync`` is the paper's protocol: every live actor demonstrates
 actor's report — an actor that dies is dropped from the barrier with a log line, and
 so is one that has not reported within the phase timeout — then trains and publishes
 version i + 1. ``async``: after the demonstrations, actors drive continuously and take
-weights as they come; the learner trains continuously and publishes every
-``publish_every`` gradient steps, writing a metrics line per version.
+weights as they come; each time reports have come in, the learner writes a metrics line
+and trains a round of ``publish_every`` gradient steps, publishing a version after the
+round and, with ``publish_interval_s``, whenever the round has trained that long (the
+same steps, published sooner: what bounds the time from a takeover to weights trained
+on it, common/latency.py, whose ``stored``, ``sampled`` and ``published`` events the
+learner puts on its metrics key).
 
 Either way it writes the same ``runs/<run>/metrics.jsonl`` as `lfi experiment`, built
 from the actors' reports, and its resolved settings to ``runs/<run>/config.toml``
@@ -50,7 +54,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from common import keys
+from common import keys, latency
 from common.bus import declare_alive, put_reliable, watch_alive
 from common.codec import (
     CodecError,
@@ -155,9 +159,15 @@ class LearnerService:
     def _on_segment(self, segment: Segment, added: bool) -> None:
         self.learner.on_stored(segment, added)
         if added:
+            at = time.time()
             self.lags.append(max(self.learner.version, 0) - segment.version)
             summary = summarize_segment(segment, store_frames(self.learner))
             put_reliable(self.session, keys.learner_segments(self.run_name), encode_summary(summary))
+            self._say(latency.stored(segment.actor_id, segment.episode, segment.steps[0], segment.steps[-1], len(self.store), at))
+
+    def _say(self, values: dict) -> None:
+        """A latency event (common/latency.py) on the learner's metrics key."""
+        put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
 
     def _publish_iteration(self, line: dict) -> None:
         """An iteration's metrics line on the bus (``iteration/<name>``), for the monitor's iteration plots."""
@@ -264,7 +274,7 @@ class LearnerService:
             lines.append(line)
             start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
             if len(lines) < self.s.iterations:
-                self.train(self.settings.publish_every)
+                self.train_round(self.settings.publish_every)
         return lines
 
     def phase(self, iteration: int, phase: str, version: int, minutes: float, collect: str) -> list[ReportMessage]:
@@ -322,12 +332,27 @@ class LearnerService:
         )  # fmt: skip
         return attempt + 1
 
-    def train(self, steps: int) -> None:
+    def train(self, steps: int, max_s: float | None = None) -> None:
+        """Train `steps` gradient steps (or those that fit in `max_s` seconds), then publish the next version."""
         log.info("training %d steps on %d frames for version %d", steps, store_frames(self.learner), self.learner.version + 1)
-        self.learner.train(steps, between_steps=lambda: self.pump())
+        self.learner.train(steps, between_steps=lambda: self.pump(), on_refresh=self._on_refresh, max_s=max_s)
         self.learner.publish()
         self.until_room(f"the checkpoint of version {self.learner.version}", self.learner.save, self.run_dir / "checkpoints")
         self.publish_weights()
+        self._say(latency.published(self.learner.version, len(self.learner.sampler), time.time()))
+
+    def _on_refresh(self) -> None:
+        """The next gradient step draws from a sampler rebuilt over new segments."""
+        self._say(latency.sampled(len(self.learner.sampler), time.time()))
+
+    def train_round(self, steps: int) -> None:
+        """async: a round of `steps` gradient steps, publishing a version every `publish_interval_s` of it and after its last step."""
+        interval = self.settings.publish_interval_s or None
+        left = steps
+        while left > 0:
+            before = self.learner.gradient_steps
+            self.train(left, max_s=interval)
+            left -= self.learner.gradient_steps - before
 
     def until_room(self, what: str, write: Callable[..., object], *args) -> None:
         """`until_room` with this service's wait, answering the bus while it waits."""

@@ -264,7 +264,10 @@ class LearnerServiceSettings:
     phase_attempts: int = 3
     """Phase timeouts in a row with no report at all before the learner gives up (exit status 3; --resume continues)."""
     publish_every: int = 200
-    """async: gradient steps between published versions."""
+    """async: gradient steps trained after each batch of the actors' reports (a round); at most this many between published versions."""
+    publish_interval_s: float = field(default=0.0, metadata=flag("publish-interval"))
+    """async: also publish a version whenever a round has trained this long, s, before its publish-every steps are done
+    (the same gradient steps, published sooner); 0: only after every publish-every steps."""
     disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))
     """While the disk is full the run pauses: a checkpoint or metrics line is tried again this often, s (ingest answers "disk full" meanwhile)."""
     ingest: IngestSettings = field(default_factory=IngestSettings, metadata=panel("Ingest"))
@@ -277,6 +280,8 @@ class LearnerServiceSettings:
             keys.validate_name(self.experiment.run, "run")  # the bus's key space lfi/<run>
         if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or not self.disk_full_wait_s > 0 or self.phase_attempts < 1:
             raise ValueError("min_actors must be >= 0, publish_every >= 1, phase_timeout_s and disk_full_wait_s positive and phase_attempts >= 1")
+        if not (self.publish_interval_s >= 0 and math.isfinite(self.publish_interval_s)):
+            raise ValueError(f"publish_interval_s must be >= 0 (0: publish by steps only), got {self.publish_interval_s}")
 
     def rebase(self, base: LearnerServiceSettings | None = None) -> LearnerServiceSettings:
         """The defaults for the experiment's backend (its overseer profile, as `ExperimentSettings.rebase`)."""
