@@ -4,10 +4,12 @@ import json
 import math
 import signal
 
+import pytest
+
 from cluster_helpers import Cluster
-from common import keys
+from common import keys, latency
 from common.bus import open_session
-from common.codec import decode_state
+from common.codec import decode_metrics, decode_state
 from common.world import WorldSettings
 from factories import log_records
 from services.lab.experiment import run_experiment
@@ -196,7 +198,16 @@ def test_garbage_on_every_key_is_dropped_and_counted_and_the_run_goes_on(tmp_pat
 
 
 def test_async_schedule_keeps_actors_driving_and_counts_policy_lag(tmp_path):
-    with Cluster(tmp_path, "free") as c:
+    events = []
+
+    def on_metrics(sample):
+        m = decode_metrics(sample.payload.to_bytes())
+        event = latency.parse(m.role, m.id, m.values)
+        if event is not None:
+            events.append(event)
+
+    with Cluster(tmp_path, "free") as c, open_session(c.router.client_options("monitor")) as watcher:
+        watcher.declare_subscriber(keys.all_metrics("free"), on_metrics)
         c.start("learner", "learner", *learner_args(3, 0.2, 0.2, "--schedule", "async", "--publish-every", "3"))
         c.start("overseer", "overseer", "--seed", str(SEED))
         c.start("a0", "actor", *actor_args("car-0", 1))
@@ -210,3 +221,12 @@ def test_async_schedule_keeps_actors_driving_and_counts_policy_lag(tmp_path):
     assert all(set(line["policy_lag"]) == {"min", "mean", "max"} and line["policy_lag"]["min"] >= 0 for line in lines)
     assert "demonstrate for" in actor_log and actor_log.count("(drive): drove") >= 3
     assert "now driving version 1" in actor_log  # swapped mid-drive, no barrier
+    # the takeover-to-weights latency: versions 0 (behaviour cloning), 1 and 2 (a round after each of the first two lines)
+    assert sorted(e.version for e in events if isinstance(e, latency.Published)) == [0, 1, 2]
+    takeovers = [e for e in events if isinstance(e, latency.Takeover)]
+    joined, pending = latency.join(events, actors={"car-0"})
+    assert joined and len(joined) + pending == len(takeovers)
+    for t in joined:
+        parts = t.parts
+        assert t.version in (1, 2) and all(v >= 0 for v in parts.values()), parts
+        assert sum(v for name, v in parts.items() if name != "total") == pytest.approx(parts["total"])

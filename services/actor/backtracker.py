@@ -22,7 +22,14 @@ Every segment carries k steps of unlabelled look-ahead after its last labelled s
 (fewer at the end of an episode, never across it). Takeovers close enough that their
 windows would overlap go into one segment, so no step is labelled twice or lost; the
 pre-takeover window never reaches back past the previous takeover's expert steps, nor
-into a segment already sent.
+into a segment already sent. A cut that a long takeover, or takeovers in a row, keep
+open is sent in pieces (`PIECE_STEPS`): once at least that many of its steps have labels
+no later takeover can change, and k steps beyond them exist, those steps go out as a
+segment with that look-ahead, and the cut goes on from its next labelled step. The labels
+are those of the unsplit cut, and each labelled step keeps its k steps of look-ahead, so
+training draws the same (step, label) pairs; what changes is that a takeover reaches the
+learner within about `PIECE_STEPS` steps of its start rather than when the run of
+takeovers ends (the async schedule's latency, common/latency.py).
 """
 
 from __future__ import annotations
@@ -35,6 +42,9 @@ import numpy as np
 from common.collection import BacktrackSettings
 from common.driving import BRAKE, DRIVER_EXPERT
 from common.segment import Segment
+
+PIECE_STEPS = 25
+"""col and lbb: a cut sends the steps whose labels are final once there are this many (5 s at 5 Hz)."""
 
 
 @dataclass
@@ -93,10 +103,12 @@ class _Cut:
 class Backtracker:
     """The actor's adder; see the module docstring."""
 
-    def __init__(self, settings: BacktrackSettings, sink: Callable[[Segment], None], actor_id: str):
+    def __init__(self, settings: BacktrackSettings, sink: Callable[[Segment], None], actor_id: str, piece_steps: int | None = PIECE_STEPS):
+        """`piece_steps`: see `PIECE_STEPS` (None: a cut is sent whole, however long)."""
         self.settings = settings
         self.sink = sink
         self.actor_id = actor_id
+        self.piece_steps = piece_steps
         self._episode: int | None = None
         self._buffer: dict[int, Step] = {}
         self._open: _Cut | None = None
@@ -125,6 +137,8 @@ class Backtracker:
             self._add_expert(step)
         elif self._open is not None:
             self._add_after_takeover(self._open, step)
+        if self._open is not None and mode != "demo":
+            self._send_final_piece(self._open)
         self._emit_ready()
         self._trim()
 
@@ -157,6 +171,7 @@ class Backtracker:
             first = max(t - self.settings.m, floor + 1, min(self._buffer)) if self.settings.mode == "lbb" else t
             if cut is None:
                 cut = self._open = _Cut(start=first)
+            cut.start = min(cut.start, first)  # a cut that sent a piece may go on from a later step
             self._relabel_before(cut, first, t, step.target)
         cut.labels[t] = (step.target, False)
         cut.last_expert = t
@@ -172,6 +187,24 @@ class Backtracker:
         if cut.post_left == 0 and t - cut.last_labelled >= reach:
             self._waiting.append(cut)
             self._open = None
+
+    def _send_final_piece(self, cut: _Cut) -> None:
+        """Send the front of an open cut once `piece_steps` of its steps have final labels and their look-ahead exists.
+
+        A later takeover relabels at most M steps before it and never at or before the
+        cut's last expert step, so labels up to max(last expert step, newest step - M) are
+        final (col relabels nothing: all are)."""
+        if self.piece_steps is None:
+            return
+        s = self.settings
+        final = self._last if s.mode == "col" else max(cut.last_expert if cut.last_expert is not None else -1, self._last - s.m)
+        end = min(final, self._last - s.k)
+        rest = {i: v for i, v in cut.labels.items() if i > end}
+        if end - cut.start + 1 < self.piece_steps or not rest or len(rest) == len(cut.labels):
+            return  # too short yet, or it closes as it is
+        piece = _Cut(start=cut.start, labels={i: v for i, v in cut.labels.items() if i <= end})
+        self._emit(piece, end=piece.last_labelled + s.k)
+        cut.start, cut.labels = min(rest), rest
 
     def _relabel_before(self, cut: _Cut, first: int, t: int, a_star: np.ndarray) -> None:
         """Label steps first..t-1 with Backtrack(a*_t, a_first, j); a_first is the anchor a_{t-m}."""

@@ -190,6 +190,7 @@ def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> 
     from services.lab.credentials import make_secrets
 
     events: list[latency.Event] = []
+    trained = [0]  # the learner's gradient steps, as its counters last said
 
     def on_metrics(sample) -> None:  # on a Zenoh thread: decode and append
         try:
@@ -199,6 +200,9 @@ def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> 
         event = latency.parse(m.role, m.id, m.values)
         if event is not None:
             events.append(event)
+        steps = m.values.get("learner/gradient_steps")
+        if m.role == "learner" and isinstance(steps, int):
+            trained[0] = steps
 
     ids = [f"car-{i}" for i in range(ASYNC_ACTORS)]
     with tempfile.TemporaryDirectory() as d, Cluster("bench", Path(d) / "logs", cwd=ROOT) as c:
@@ -220,13 +224,16 @@ def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> 
         for i, ident in enumerate(ids):
             c.start(f"actor-{i}", "actor", *common, *login(ident), "--runs-dir", d, "--id", ident, "--seed", str(i), "--scenario", scenario)
         _until(c, lambda: any(isinstance(e, latency.Published) for e in events), 600, "version 0")  # the async schedule starts with it
-        start = time.monotonic()
+        start, steps_before = time.monotonic(), trained[0]
         _until(c, lambda: time.monotonic() - start >= seconds, seconds + 60, "the end")
-        taken = list(events)
+        taken, steps = list(events), trained[0] - steps_before
     latencies, pending = latency.join(taken, ids)
     versions = {e.version for e in taken if isinstance(e, latency.Published)}
     records = [dataclasses.asdict(t) for t in latencies]
-    return {"seconds": seconds, "takeovers": len(latencies), "pending": pending, "versions": len(versions), **latency.summarize(latencies), "records": records}
+    return {
+        "seconds": seconds, "takeovers": len(latencies), "pending": pending, "versions": len(versions), "steps_per_s": steps / seconds,
+        **latency.summarize(latencies), "records": records,
+    }  # fmt: skip
 
 
 def _until(c, done, timeout: float, what: str) -> None:
@@ -601,7 +608,8 @@ def run_bench(settings: BenchSettings) -> None:
         a = async_latency(scenarios[0], settings.async_s, options)
         results["async"] = a
         typer.echo(
-            f"learner options: {' '.join(options) or 'its defaults'}; {a['versions']} versions; {a['takeovers']} takeovers arrived, {a['pending']} on their way"
+            f"learner options: {' '.join(options) or 'its defaults'}; {a['steps_per_s']:.2f} gradient steps/s; {a['versions']} versions; "
+            f"{a['takeovers']} takeovers arrived, {a['pending']} on their way"
         )
         typer.echo("part | p50 s | p90 s | max s")
         for name in latency.PARTS:

@@ -265,7 +265,7 @@ class LearnerServiceSettings:
     """Phase timeouts in a row with no report at all before the learner gives up (exit status 3; --resume continues)."""
     publish_every: int = 200
     """async: gradient steps trained after each batch of the actors' reports (a round); at most this many between published versions."""
-    publish_interval_s: float = field(default=0.0, metadata=flag("publish-interval"))
+    publish_interval_s: float = field(default=5.0, metadata=flag("publish-interval"))
     """async: also publish a version whenever a round has trained this long, s, before its publish-every steps are done
     (the same gradient steps, published sooner); 0: only after every publish-every steps."""
     disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))

@@ -5,7 +5,7 @@ import pytest
 
 from common.collection import BacktrackSettings
 from common.driving import DRIVER_EXPERT, DRIVER_POLICY
-from services.actor.backtracker import Backtracker, Step, backtrack
+from services.actor.backtracker import PIECE_STEPS, Backtracker, Step, backtrack
 
 STACK = 2
 
@@ -18,10 +18,10 @@ def obs(t):
     return np.stack([frame(max(t - j, 0)) for j in reversed(range(STACK))])
 
 
-def run(drivers, settings, policy_action=lambda t: [round(0.1 * t, 6) % 1.0, 0.0], expert_action=lambda t: [-0.5, 1.0], episodes=None):
+def run(drivers, settings, policy_action=lambda t: [round(0.1 * t, 6) % 1.0, 0.0], expert_action=lambda t: [-0.5, 1.0], episodes=None, piece_steps=PIECE_STEPS):
     """Feed one episode per driver string ("p"/"e" per step); return the segments."""
     out = []
-    bt = Backtracker(settings, out.append, actor_id="car")
+    bt = Backtracker(settings, out.append, actor_id="car", piece_steps=piece_steps)
     for episode, ds in enumerate(drivers if isinstance(drivers, list) else [drivers]):
         bt.add_first(episode)
         for t, d in enumerate(ds):
@@ -171,3 +171,52 @@ def test_noisy_demonstration_is_labelled_with_the_clean_expert_action():
     (seg,) = out
     np.testing.assert_allclose(seg.label[:, 0], [0.0, 0.1, 0.2], atol=1e-6)
     np.testing.assert_allclose(seg.action[:, 0], [0.3, 0.4, 0.5], atol=1e-6)
+
+
+def labels_by_step(segs):
+    """(episode, step) -> (label, backtracked) of every labelled step, and its look-ahead's last step."""
+    out = {}
+    for s in segs:
+        for i in np.flatnonzero(s.labelled):
+            out[(s.episode, int(s.steps[i]))] = (tuple(s.label[i].tolist()), bool(s.backtracked[i]), int(s.steps[-1]))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["col", "lbb"])
+def test_long_cuts_go_out_in_pieces_with_the_labels_and_look_ahead_of_the_whole(mode):
+    rng = np.random.default_rng(1)
+    settings = BacktrackSettings(mode=mode, m=4, m_post=3, k=5)
+    # runs of takeovers a few policy steps apart (one long cut each), and long takeovers
+    episodes = ["".join(("e" * int(rng.integers(1, 8)) + "p" * int(rng.integers(1, 9))) for _ in range(int(rng.integers(2, 40)))) for _ in range(20)]
+    episodes += ["p" * 10 + "e" * 80 + "p" * 20]
+    whole = labels_by_step(run(episodes, settings, piece_steps=None))
+    for piece_steps in (1, 7, 25):
+        segs = run(episodes, settings, piece_steps=piece_steps)
+        pieces = labels_by_step(segs)
+        assert {key: v[:2] for key, v in pieces.items()} == {key: v[:2] for key, v in whole.items()}
+        for (episode, t), (_, _, last) in pieces.items():
+            assert last == min(t + settings.k, len(episodes[episode]) - 1) or last >= t + settings.k  # its look-ahead is there
+        for s in segs:
+            s.validate()
+            assert s.steps[0] == min(labelled_steps(s))
+        if piece_steps == 25:  # no piece shorter than 25 steps, but where a cut ended on its own
+            assert len(segs) > len(run(episodes, settings, piece_steps=None))
+
+
+def test_a_long_takeover_reaches_the_sink_within_piece_steps_of_its_start():
+    out, sent_at = [], []
+    bt = Backtracker(BacktrackSettings(mode="lbb", m=3, m_post=2, k=2), lambda seg: (out.append(seg), sent_at.append(t)), actor_id="car", piece_steps=10)
+    bt.add_first(0)
+    ds = "p" * 10 + "e" * 60 + "p" * 10
+    for t, d in enumerate(ds):
+        expert = d == "e"
+        bt.add(
+            Step(
+                t, obs(t), 10.0, 0, np.array([-0.5, 1.0] if expert else [0.1, 0.0], np.float32), DRIVER_EXPERT if expert else DRIVER_POLICY, 7, 0.2 * t, 2.0 * t
+            )
+        )
+    bt.reset()
+    # the cut starts at 7 (M = 3 before the takeover at 10); its first piece, steps 7..16 labelled, goes out at step 18
+    assert (out[0].steps[0], labelled_steps(out[0])[-1], sent_at[0]) == (7, 16, 18)
+    assert [labelled_steps(s)[0] for s in out] == [7, 17, 27, 37, 47, 57, 67]
+    assert sum(s.n_labelled for s in out) == 3 + 60 + 2

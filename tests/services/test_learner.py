@@ -150,3 +150,32 @@ def test_the_steering_weight_scales_only_the_steering_term():
     assert (weighted - plain).tolist() == pytest.approx([19 * 0.04, 0.0], abs=1e-6)
     with pytest.raises(ValueError, match="steer_weight"):
         LearnerSettings(steer_weight=0.0)
+
+
+def train_six_steps(learner, max_s):
+    """Six gradient steps in calls of `train(..., max_s)`, a fifth segment arriving before the fourth (as over the bus,
+    between steps); the sampler sizes `on_refresh` saw and the number of calls."""
+    refreshed = []
+
+    def arrive():
+        if learner.gradient_steps == 3 and len(learner.store) == 4:
+            learner.add(learner_segment(4))
+
+    calls = 0
+    while learner.gradient_steps < 6:
+        learner.train(
+            6 - learner.gradient_steps, progress_every=0, between_steps=arrive, on_refresh=lambda: refreshed.append(len(learner.sampler)), max_s=max_s
+        )
+        calls += 1
+    return refreshed, calls
+
+
+def test_a_round_cut_by_time_trains_the_same_weights_and_says_when_new_segments_are_drawn(tmp_path):
+    """`max_s` splits a round into calls (the async learner publishes between them): same steps, same draws, same weights."""
+    runs = []
+    for name, max_s, calls in (("whole", None, 1), ("cut", 0.0, 6)):  # max_s=0: one step per call (the first always runs)
+        learner, store = make(tmp_path, "subgoal", name)
+        assert train_six_steps(learner, max_s) == ([4, 5], calls)  # the first step draws from the 4 segments, the fourth from 5
+        runs.append(parameters(learner))
+        store.close()
+    assert all(torch.equal(x, y) for x, y in zip(*runs))
