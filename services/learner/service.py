@@ -27,12 +27,13 @@ Two schedules. ``sync`` is the paper's protocol: every live actor demonstrates
 actor's report — an actor that dies is dropped from the barrier with a log line, and
 so is one that has not reported within the phase timeout — then trains and publishes
 version i + 1. ``async``: after the demonstrations, actors drive continuously and take
-weights as they come; each time reports have come in, the learner writes a metrics line
-and trains a round of ``publish_every`` gradient steps, publishing a version after the
-round and, with ``publish_interval_s``, whenever the round has trained that long (the
-same steps, published sooner: what bounds the time from a takeover to weights trained
-on it, common/latency.py, whose ``stored``, ``sampled`` and ``published`` events the
-learner puts on its metrics key).
+weights as they come; each time reports have come in, the learner writes a metrics line,
+and it trains a round of ``publish_every`` gradient steps for each line but the last,
+one line ahead (the first as the drive begins, not after the first reports), publishing
+a version after the round and, with ``publish_interval_s``, whenever the round has
+trained that long (the same steps, published sooner). Both bound the time from a
+takeover to weights trained on it (common/latency.py, whose ``stored``, ``sampled`` and
+``published`` events the learner puts on its metrics key).
 
 Either way it writes the same ``runs/<run>/metrics.jsonl`` as `lfi experiment`, built
 from the actors' reports, and its resolved settings to ``runs/<run>/config.toml``
@@ -262,19 +263,22 @@ class LearnerService:
         self.reports, self.lags = [], []
         self.publish_schedule(len(lines), "drive", self.learner.version, self.s.minutes_per_iteration, self.s.collect, continuous=True)
         start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
+        # A round for each line but the last, as many as ever, one line ahead: the first as the drive begins
+        # (not after the first reports, while the first takeovers wait), the (r + 1)-th once r lines are written.
+        first, rounds, most = len(lines), 0, self.s.iterations - len(lines) - 1
         while len(lines) < self.s.iterations:
             self.pump(timeout=0.01)
-            if not self.reports:
-                continue
-            version = self.learner.version
-            reports, self.reports = self.reports, []
-            line = self._line(len(lines), reports, frames, segments, time.perf_counter() - start, version=version)
-            self.until_room("the metrics line", append_metrics, self.metrics_path, line)
-            self._publish_iteration(line)
-            lines.append(line)
-            start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
-            if len(lines) < self.s.iterations:
+            if self.reports:
+                version = self.learner.version
+                reports, self.reports = self.reports, []
+                line = self._line(len(lines), reports, frames, segments, time.perf_counter() - start, version=version)
+                self.until_room("the metrics line", append_metrics, self.metrics_path, line)
+                self._publish_iteration(line)
+                lines.append(line)
+                start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
+            if rounds < min(len(lines) - first + 1, most):
                 self.train_round(self.settings.publish_every)
+                rounds += 1
         return lines
 
     def phase(self, iteration: int, phase: str, version: int, minutes: float, collect: str) -> list[ReportMessage]:
@@ -334,7 +338,8 @@ class LearnerService:
 
     def train(self, steps: int, max_s: float | None = None) -> None:
         """Train `steps` gradient steps (or those that fit in `max_s` seconds), then publish the next version."""
-        log.info("training %d steps on %d frames for version %d", steps, store_frames(self.learner), self.learner.version + 1)
+        most = "" if max_s is None else f" (or for {max_s:g} s)"
+        log.info("training %d steps%s on %d frames for version %d", steps, most, store_frames(self.learner), self.learner.version + 1)
         self.learner.train(steps, between_steps=lambda: self.pump(), on_refresh=self._on_refresh, max_s=max_s)
         self.learner.publish()
         self.until_room(f"the checkpoint of version {self.learner.version}", self.learner.save, self.run_dir / "checkpoints")
