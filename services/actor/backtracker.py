@@ -22,8 +22,9 @@ Every segment carries k steps of unlabelled look-ahead after its last labelled s
 (fewer at the end of an episode, never across it). Takeovers close enough that their
 windows would overlap go into one segment, so no step is labelled twice or lost; the
 pre-takeover window never reaches back past the previous takeover's expert steps, nor
-into a segment already sent. A cut that a long takeover, or takeovers in a row, keep
-open is sent in pieces (`PIECE_STEPS`): once at least that many of its steps have labels
+into a segment already sent. Asked to (``piece_steps``; the async schedule's actors
+do), a cut that a long takeover, or takeovers in a row, keep open is sent in pieces
+(`PIECE_STEPS`): once at least that many of its steps have labels
 no later takeover can change, and k steps beyond them exist, those steps go out as a
 segment with that look-ahead, and the cut goes on from its next labelled step. The labels
 are those of the unsplit cut, and each labelled step keeps its k steps of look-ahead, so
@@ -44,7 +45,7 @@ from common.driving import BRAKE, DRIVER_EXPERT
 from common.segment import Segment
 
 PIECE_STEPS = 25
-"""col and lbb: a cut sends the steps whose labels are final once there are this many (5 s at 5 Hz)."""
+"""col and lbb, async: a cut sends the steps whose labels are final once there are this many (5 s at 5 Hz)."""
 
 
 @dataclass
@@ -103,8 +104,8 @@ class _Cut:
 class Backtracker:
     """The actor's adder; see the module docstring."""
 
-    def __init__(self, settings: BacktrackSettings, sink: Callable[[Segment], None], actor_id: str, piece_steps: int | None = PIECE_STEPS):
-        """`piece_steps`: see `PIECE_STEPS` (None: a cut is sent whole, however long)."""
+    def __init__(self, settings: BacktrackSettings, sink: Callable[[Segment], None], actor_id: str, piece_steps: int | None = None):
+        """`piece_steps`: send a long cut in pieces of at least this many steps (`PIECE_STEPS`); None: whole, however long."""
         self.settings = settings
         self.sink = sink
         self.actor_id = actor_id

@@ -74,7 +74,7 @@ from common.seeding import demonstration_seed, iteration_seed
 from common.signing import public_key_path
 from services.actor.actor import Actor
 from services.actor.backends import backend_info, make_vehicle
-from services.actor.backtracker import Backtracker
+from services.actor.backtracker import PIECE_STEPS, Backtracker
 from services.actor.noise import SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.progress import PhaseProgress
@@ -474,7 +474,7 @@ class ActorService:
             vehicle,
             policy,
             self.link,
-            [Backtracker(backtrack, ship, s.actor_id)],
+            [Backtracker(backtrack, ship, s.actor_id, piece_steps=PIECE_STEPS if schedule.continuous else None)],
             on_step=on_step,
             between_steps=None if demonstrating else self._between_steps,
             demonstration=SteeringNoise(s.noise, seed=s.seed) if demonstrating else None,

@@ -521,7 +521,7 @@ class BenchSettings:
 
 @settings_command(BenchSettings)
 def bench_command(settings: BenchSettings):
-    """Measure the cost of the bus: steps/s vs one process, weight propagation, verdict round trip, ingest, scaling."""
+    """Measure the cost of the bus: steps/s vs one process, weight propagation, verdict round trip, ingest, scaling; the async takeover-to-weights latency."""
     run_bench(settings)
 
 

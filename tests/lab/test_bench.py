@@ -26,7 +26,8 @@ def test_bench_defaults_then_a_file_then_flags(tmp_path: Path, monkeypatch):
     assert invoke(["bench", "--config", str(config), "--only", "ingest", "--only", "codec", "--out", "b.json"]).exit_code == 0
     default, mine = got
     assert (default.minutes, default.scenarios, default.out, default.parts) == (1.0, ["highway", "racetrack"], None, list(BenchPart))
-    assert len(default.parts) == 8 and (default.device, default.seconds, default.threads) == ("cpu", 10.0, 2)
+    assert len(default.parts) == 9 and (default.device, default.seconds, default.threads) == ("cpu", 10.0, 2)
+    assert (default.async_s, default.publish_every, default.publish_interval_s) == (120.0, None, None)  # async: the learner's own
     assert (mine.minutes, mine.scenarios, mine.out, mine.parts, mine.threads) == (0.5, ["highway"], "b.json", ["ingest", "codec"], 4)
 
 
@@ -34,7 +35,7 @@ def test_bench_refuses_an_unknown_part(monkeypatch):
     got = capture(monkeypatch, services.lab.bench, "run_bench")
     result = invoke(["bench", "--only", "codecs"])
     assert result.exit_code == 2
-    assert "'env', 'stack', 'weights', 'ingest', 'scaling', 'monitor', 'codec', 'train'" in " ".join(result.output.split())
+    assert "'env', 'stack', 'weights', 'ingest', 'scaling', 'monitor', 'codec', 'train', 'async'" in " ".join(result.output.split())
     assert got == []
 
 

@@ -50,7 +50,10 @@ def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     learner_own = {"schedule", "min-actors", "phase-timeout", "phase-attempts", "publish-every", "publish-interval", "disk-full-wait"}
     assert learner.keys() - experiment.keys() == learner_own | bus | ingest
     launcher = {"actors", "port", "viewer", "connect", "id-prefix", "weights-key", "secrets", "insecure", "restarts", "restart-window"}
-    assert up.keys() - experiment.keys() == {"schedule", "phase-timeout", "phase-attempts", "publish-every", "publish-interval", "disk-full-wait"} | launcher | ingest
+    assert (
+        up.keys() - experiment.keys()
+        == {"schedule", "phase-timeout", "phase-attempts", "publish-every", "publish-interval", "disk-full-wait"} | launcher | ingest
+    )
     assert (up["actors"], up["port"], up["viewer"], up["schedule"]) == (2, 7447, "none", "sync")
 
 

@@ -18,7 +18,7 @@ def obs(t):
     return np.stack([frame(max(t - j, 0)) for j in reversed(range(STACK))])
 
 
-def run(drivers, settings, policy_action=lambda t: [round(0.1 * t, 6) % 1.0, 0.0], expert_action=lambda t: [-0.5, 1.0], episodes=None, piece_steps=PIECE_STEPS):
+def run(drivers, settings, policy_action=lambda t: [round(0.1 * t, 6) % 1.0, 0.0], expert_action=lambda t: [-0.5, 1.0], episodes=None, piece_steps=None):
     """Feed one episode per driver string ("p"/"e" per step); return the segments."""
     out = []
     bt = Backtracker(settings, out.append, actor_id="car", piece_steps=piece_steps)
@@ -189,8 +189,8 @@ def test_long_cuts_go_out_in_pieces_with_the_labels_and_look_ahead_of_the_whole(
     # runs of takeovers a few policy steps apart (one long cut each), and long takeovers
     episodes = ["".join(("e" * int(rng.integers(1, 8)) + "p" * int(rng.integers(1, 9))) for _ in range(int(rng.integers(2, 40)))) for _ in range(20)]
     episodes += ["p" * 10 + "e" * 80 + "p" * 20]
-    whole = labels_by_step(run(episodes, settings, piece_steps=None))
-    for piece_steps in (1, 7, 25):
+    whole = labels_by_step(run(episodes, settings))
+    for piece_steps in (1, 7, PIECE_STEPS):
         segs = run(episodes, settings, piece_steps=piece_steps)
         pieces = labels_by_step(segs)
         assert {key: v[:2] for key, v in pieces.items()} == {key: v[:2] for key, v in whole.items()}
@@ -199,8 +199,7 @@ def test_long_cuts_go_out_in_pieces_with_the_labels_and_look_ahead_of_the_whole(
         for s in segs:
             s.validate()
             assert s.steps[0] == min(labelled_steps(s))
-        if piece_steps == 25:  # no piece shorter than 25 steps, but where a cut ended on its own
-            assert len(segs) > len(run(episodes, settings, piece_steps=None))
+        assert len(segs) > len(run(episodes, settings))  # there were long cuts to send in pieces
 
 
 def test_a_long_takeover_reaches_the_sink_within_piece_steps_of_its_start():
