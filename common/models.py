@@ -347,12 +347,14 @@ def _infer_one(model: Policy, frames: np.ndarray, speed: float, command: int, fn
     x = torch.from_numpy(np.ascontiguousarray(frames)).unsqueeze(0).to(device)
     v = torch.tensor([float(speed)], dtype=torch.float32, device=device)
     c = torch.tensor([int(command)], dtype=torch.long, device=device)
-    was_training = model.training
-    model.eval()
-    try:
+    if model.training:  # a learner's model: eval for this step, then back (an actor's stays in eval: no walk over its modules)
+        model.eval()
+        try:
+            steer, brake_logit, *rest = fn(x, v, c)
+        finally:
+            model.train()
+    else:
         steer, brake_logit, *rest = fn(x, v, c)
-    finally:
-        model.train(was_training)
     steer_value = float(np.clip(steer.item(), -1.0, 1.0))
     brake_value = 1.0 if brake_logit.item() >= 0.0 else 0.0
     # NaN survives the clip; validate_action turns it into an error rather than a command.
