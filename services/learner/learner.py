@@ -16,9 +16,9 @@ whatever the order segments arrived in (batches are drawn over the segments in a
 canonical order): every random draw (batches, augmentation shifts, dropout) comes from
 generators the learner owns, deterministic algorithms are switched on, and checkpoints
 carry the generators' states so a restored learner continues exactly where the saved
-one stopped. `train` prepares the next batch in a background thread while the current
-one trains (`services.learner.batches`), with the same draws as `step` makes one at a
-time. It trains on the CPU or a GPU (`device`), in float32 or under bfloat16 autocast
+one stopped. On a GPU `train` prepares the next batches in a background thread while
+the current one trains (`services.learner.batches`, `prefetch_depth`), with the same
+draws as `step` makes one at a time; on the CPU it draws them in the loop by default. It trains on the CPU or a GPU (`device`), in float32 or under bfloat16 autocast
 (`precision`, `services.learner.device`); with ``precision="fp32"`` on the CPU the
 weights are bit-identical to those of earlier versions of this module.
 
@@ -77,6 +77,7 @@ class Learner:
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.optimizer = adam(self.model.parameters(), s.lr, self.device, self.dtype)
         self.recipe = BatchRecipe(s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda")
+        self.prefetch = prefetch_depth(s.prefetch, self.device)
         log.info("learner trains on %s in %s", self.device, precision_name(self.dtype))
         self.store = store
         self.sampler = canonical_sampler(store)
@@ -143,7 +144,7 @@ class Learner:
                         batches = None
                     if on_refresh is not None:
                         on_refresh()
-                if batches is None and self.settings.prefetch:
+                if batches is None and self.prefetch:
                     batches = self._prefetcher(steps - i + 1)
                 terms = self._train_on(self._draw() if batches is None else batches.next())
                 done = i
@@ -235,7 +236,7 @@ class Learner:
     def _prefetcher(self, count: int) -> Prefetcher:
         """`count` batches drawn ahead, in a thread, from the sampler of now."""
         draw = functools.partial(draw_batch, self.recipe, self.sampler, self.rng, self.augment_rng)
-        return Prefetcher(draw, count, self._draw_state, self._set_draw_state, depth=self.settings.prefetch)
+        return Prefetcher(draw, count, self._draw_state, self._set_draw_state, depth=self.prefetch)
 
     def _draw_state(self) -> tuple:
         return self.rng.bit_generator.state, self.augment_rng.get_state()
@@ -243,6 +244,16 @@ class Learner:
     def _set_draw_state(self, state: tuple) -> None:
         self.rng.bit_generator.state, augment = state
         self.augment_rng.set_state(augment)
+
+
+def prefetch_depth(prefetch: int | None, device: torch.device) -> int:
+    """Batches drawn ahead: as set, or unset 2 on a GPU (it waits for nothing but batches) and 0 on the CPU.
+
+    On the CPU the drawing thread competes with torch's threads for the same cores;
+    on this project's 2-core machine it cost 20-30 % of the samples/s (both policies)."""
+    if prefetch is not None:
+        return prefetch
+    return 2 if device.type == "cuda" else 0
 
 
 def adam(params, lr: float, device: torch.device, dtype: torch.dtype) -> torch.optim.Adam:

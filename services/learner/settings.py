@@ -107,8 +107,9 @@ class LearnerSettings:
     """Where to train: auto (a GPU if torch sees one), cpu or cuda (an error without one)."""
     precision: Precision = Precision.auto
     """fp32, or bf16 (autocast; weights stay float32); auto: bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs)."""
-    prefetch: int = 2
-    """Batches prepared ahead in a background thread while one trains (0: none, draw in the training loop)."""
+    prefetch: int | None = None
+    """Batches prepared ahead in a background thread while one trains; 0: none, drawn in the training loop; unset: 2 on
+    a GPU, 0 on the CPU (where that thread takes cores from torch's own: 20-30 % fewer samples/s on 2 cores)."""
     checkpoints_kept: int = 3
     """Checkpoints kept in <run>/checkpoints, the newest (each holds the model and Adam's moments: ~20 MB for the small encoder)."""
     model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout"))
@@ -121,7 +122,7 @@ class LearnerSettings:
     def __post_init__(self):
         if self.batch_size < 1 or self.threads < 1 or self.checkpoints_kept < 1:
             raise ValueError(f"batch_size, threads and checkpoints_kept must be at least 1, got {self.batch_size}, {self.threads} and {self.checkpoints_kept}")
-        if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch, self.train_epochs) < 0:
+        if min(self.bc_steps, self.steps_per_iteration, self.augment_pad, self.prefetch or 0, self.train_epochs) < 0:
             raise ValueError("bc_steps, steps_per_iteration (train steps), train_epochs, augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")

@@ -19,7 +19,7 @@ UP_SH_DEFAULTS = {
     "backend": "highway", "truck-scenario": "mixed", "scenario": "highway", "traffic": None, "delay": 0.5, "jitter": 0.0,
     "m": 5, "m-post": None, "batch-size": 64, "lr": 3e-4, "bc-steps": 400, "train-steps": 250, "augment-pad": 4, "threads": 2,
     "dropout": 0.5, "runs-dir": "runs", "negatives": "near", "policy-hz": 5.0, "loss-log-every": 25, "record-steps": True,
-    "device": "auto", "precision": "auto", "prefetch": 2, "encoder": "small", "checkpoints-kept": 3, "train-epochs": 0.0, "steer-weight": 1.0,
+    "device": "auto", "precision": "auto", "prefetch": None, "encoder": "small", "checkpoints-kept": 3, "train-epochs": 0.0, "steer-weight": 1.0,
 }  # fmt: skip
 ONE_PROCESS_ONLY = {"loss-log-every", "record-steps", "policy-hz"}
 """Options of lfi experiment that the learner on the bus has no use for (the actors' step rate is their own): file settings there."""

@@ -21,7 +21,7 @@ from services.learner.device import (
     resolve_device,
     resolve_precision,
 )
-from services.learner.learner import Learner, LearnerSettings
+from services.learner.learner import Learner, LearnerSettings, prefetch_depth
 
 PRECISIONS = ["fp32", "bf16"]
 STACK, SIDE = 4, 36
@@ -260,3 +260,9 @@ def test_throughput_row_compares_fp32_with_the_fast_precision_on_the_same_data(t
     assert row["fp32"] > 0 and row["rate"] > 0 and row["assembly"] > 0
     assert row["ratio"] == pytest.approx(row["rate"] / row["fp32"])
     assert format_row(row).startswith("subgoal | small | cpu | 8 | ")
+
+
+def test_batches_are_drawn_ahead_on_a_gpu_and_in_the_loop_on_the_cpu_unless_set():
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert (prefetch_depth(None, cpu), prefetch_depth(None, gpu)) == (0, 2)
+    assert (prefetch_depth(3, cpu), prefetch_depth(0, gpu)) == (3, 0)
