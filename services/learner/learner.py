@@ -18,7 +18,8 @@ generators the learner owns, deterministic algorithms are switched on, and check
 carry the generators' states so a restored learner continues exactly where the saved
 one stopped. On a GPU `train` prepares the next batches in a background thread while
 the current one trains (`services.learner.batches`, `prefetch_depth`), with the same
-draws as `step` makes one at a time; on the CPU it draws them in the loop by default. It trains on the CPU or a GPU (`device`), in float32 or under bfloat16 autocast
+draws as `step` makes one at a time; on the CPU it draws them in the loop by default.
+It trains on the CPU or a GPU (`device`), in float32 or under bfloat16 autocast
 (`precision`, `services.learner.device`); with ``precision="fp32"`` on the CPU the
 weights are bit-identical to those of earlier versions of this module.
 

@@ -14,6 +14,7 @@ import dataclasses
 import math
 import sys
 import threading
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -226,8 +227,13 @@ def test_only_actors_on_the_bus_are_drawn_at_most_max_actors_and_a_gone_one_is_f
 
     settings = MonitorSettings(roster=RosterSettings(max_actors=3))
     with Running(router, tmp_path, settings) as mon, open_session(router.client_options()) as pub:
-        tokens = {a: declare_alive(pub, RUN, "actor", a) for a in ("r0", "r1", "r2", "r3")}
-        assert wait_until(lambda: sum(mon.service.roster.is_alive(a) for a in tokens) == 3, timeout=5)
+        # r3 comes once the first three are on the roster: tokens declared together may reach a monitor that is
+        # still subscribing through its liveliness query, whose replies come in no particular order.
+        tokens = {a: declare_alive(pub, RUN, "actor", a) for a in ("r0", "r1", "r2")}
+        assert wait_until(lambda: all(mon.service.roster.is_alive(a) for a in tokens), timeout=5)
+        tokens["r3"] = declare_alive(pub, RUN, "actor", "r3")
+        time.sleep(0.5)
+        assert not mon.service.roster.is_alive("r3")  # no room
         for step in range(5):
             for actor in [*tokens, *(f"forged-{i}" for i in range(200))]:
                 put_reliable(pub, keys.actor_state(RUN, actor), state(actor, step))
