@@ -9,7 +9,7 @@ with ``--resume`` signs with the key its actors already hold. On the wire a sign
 message is ``b"LFW2" | signature (64 bytes) | message``, the signature being over
 ``b"lfi/weights/v2\\0" | run name | b"\\0" | SHA-256(message)``: the message is hashed
 once, by hashlib (a weights message is up to 256 MB; SHA-256 runs on the CPU's SHA
-instructions, 2-3 times as fast as the SHA-512 inside Ed25519 over the same bytes),
+instructions, 2-3 times as fast as the SHA-512 the v1 signature was over, which has no such instructions here),
 and the run is named, so signed weights of one run are no weights of another even under
 the same key. (``LFW1``, signed over SHA-512, is no longer read.) Verification raises
 `SignatureError`, a `common.codec.CodecError`, so a receiver refuses a forged, unsigned
