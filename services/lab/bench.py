@@ -38,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,13 +110,30 @@ def in_process_steps_per_s(scenario: str, minutes: float) -> float:
     return metrics.steps / elapsed
 
 
-def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = False) -> dict:
-    """A real cluster drives one sync iteration; per-actor steps/s and verdict round trips as each actor put them on the bus."""
+def _secured_bus(c, d: Path, ids: list[str], on_metrics) -> tuple[list[str], Callable[[str], list[str]]]:
+    """The bus as a run has it, for a bench cluster `c` in `d`: a secured router with users for `ids`, and
+    `on_metrics` subscribed to every metrics key (as the monitor). Returns the services' common options and
+    ``login(user)``, their --credentials option."""
     from common import keys
     from common.bus import ZenohOptions
+    from services.lab.credentials import make_secrets
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    secrets = make_secrets("bench", d / "secrets", ids)
+
+    def login(user: str) -> list[str]:
+        return ["--credentials", str(secrets.credentials_file(user))]
+
+    c.start("router", "router", "--listen", endpoint, "--secrets", str(secrets.root), stop_last=True)
+    joined = c.join(ZenohOptions(connect=[endpoint], credentials=login("monitor")[1]), router="router")
+    joined.declare_subscriber(keys.all_metrics("bench"), on_metrics)
+    return ["--run", "bench", "--connect", endpoint], login
+
+
+def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = False) -> dict:
+    """A real cluster drives one sync iteration; per-actor steps/s and verdict round trips as each actor put them on the bus."""
     from common.codec import CodecError, decode_metrics
     from services.lab.cluster import Cluster
-    from services.lab.credentials import make_secrets
 
     drives: dict[str, dict] = {}
 
@@ -130,16 +148,7 @@ def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = Fa
 
     ids = [f"car-{i}" for i in range(actors)]
     with tempfile.TemporaryDirectory() as d, Cluster("bench", Path(d) / "logs", cwd=ROOT) as c:
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        secrets = make_secrets("bench", Path(d) / "secrets", ids)  # the bus as a run has it: secured
-
-        def login(user: str) -> list[str]:
-            return ["--credentials", str(secrets.credentials_file(user))]
-
-        c.start("router", "router", "--listen", endpoint, "--secrets", str(secrets.root), stop_last=True)
-        joined = c.join(ZenohOptions(connect=[endpoint], credentials=login("monitor")[1]), router="router")
-        joined.declare_subscriber(keys.all_metrics("bench"), on_metrics)
-        common = ["--run", "bench", "--connect", endpoint]
+        common, login = _secured_bus(c, Path(d), ids, on_metrics)
         c.start(
             "learner", "learner", *common, "--runs-dir", d, "--scenario", scenario, "--iterations", "1",
             "--minutes-per-iteration", str(minutes), "--bc-minutes", "0.05", "--bc-steps", "1",
@@ -184,11 +193,8 @@ def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> 
     shorter behaviour cloning, `ASYNC_WARM_UP`, and `learner_options`): the latency of every takeover of its first `seconds`
     of async driving that reached every actor's weights by then (common/latency.py), joined from the
     events the services put on their metrics keys."""
-    from common import keys
-    from common.bus import ZenohOptions
     from common.codec import CodecError, decode_metrics
     from services.lab.cluster import Cluster
-    from services.lab.credentials import make_secrets
 
     events: list[latency.Event] = []
     trained = [0]  # the learner's gradient steps, as its counters last said
@@ -207,16 +213,7 @@ def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> 
 
     ids = [f"car-{i}" for i in range(ASYNC_ACTORS)]
     with tempfile.TemporaryDirectory() as d, Cluster("bench", Path(d) / "logs", cwd=ROOT) as c:
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        secrets = make_secrets("bench", Path(d) / "secrets", ids)
-
-        def login(user: str) -> list[str]:
-            return ["--credentials", str(secrets.credentials_file(user))]
-
-        c.start("router", "router", "--listen", endpoint, "--secrets", str(secrets.root), stop_last=True)
-        joined = c.join(ZenohOptions(connect=[endpoint], credentials=login("monitor")[1]), router="router")
-        joined.declare_subscriber(keys.all_metrics("bench"), on_metrics)
-        common = ["--run", "bench", "--connect", endpoint]
+        common, login = _secured_bus(c, Path(d), ids, on_metrics)
         c.start(
             "learner", "learner", *common, "--runs-dir", d, "--scenario", scenario, "--schedule", "async", "--iterations", "1000000",
             *ASYNC_WARM_UP, "--min-actors", str(ASYNC_ACTORS), *login("learner"), *learner_options,

@@ -45,7 +45,8 @@ def test_round_trip_is_bitwise_exact_through_msgpack():
     assert_bitwise_equal(source.state_dict(), target.state_dict())
 
 
-def test_round_trip_keeps_integer_buffers_and_works_for_branched():
+def branched_pair_with_an_integer_buffer():
+    """A branched model with an int64 buffer, and a copy whose every tensor differs from it."""
     source = model(0, ModelSettings(**{**SETTINGS.__dict__, "policy": "branched"}))
     source.register_buffer("steps_seen", torch.tensor([3, -4], dtype=torch.int64))
     target = copy.deepcopy(source)
@@ -53,6 +54,11 @@ def test_round_trip_keeps_integer_buffers_and_works_for_branched():
         target.steps_seen.zero_()
         for p in target.parameters():
             p.add_(1.0)
+    return source, target
+
+
+def test_round_trip_keeps_integer_buffers_and_works_for_branched():
+    source, target = branched_pair_with_an_integer_buffer()
     assert load_named_tensors(target, to_named_tensors(source, 0)) == 0
     assert_bitwise_equal(source.state_dict(), target.state_dict())
 
@@ -78,13 +84,7 @@ def test_checked_tensors_are_views_of_the_received_bytes():
 
 
 def test_bf16_on_the_wire_halves_the_bytes_and_loads_within_its_rounding():
-    source = model(0, ModelSettings(**{**SETTINGS.__dict__, "policy": "branched"}))
-    source.register_buffer("steps_seen", torch.tensor([3, -4], dtype=torch.int64))
-    target = copy.deepcopy(source)
-    with torch.no_grad():
-        target.steps_seen.zero_()
-        for p in target.parameters():
-            p.add_(1.0)
+    source, target = branched_pair_with_an_integer_buffer()
     full, narrow = to_named_tensors(source, 4), to_named_tensors(source, 4, bf16=True)
     sizes = {t["name"]: (len(t["data"]), t["dtype"]) for t in narrow["tensors"]}
     assert sizes["steps_seen"] == (16, "int64")  # only float32 is narrowed
