@@ -560,4 +560,8 @@ def test_the_service_drives_any_overseer_through_the_protocol(router):
             assert got.empty() and wait_until(lambda: dataclasses.astuple(service.counters)[:4] == (6, 6, 3, 0), timeout=2), service.counters
         sub.undeclare()
     assert not thread.is_alive()
-    assert (overseer.calls["describe"], overseer.calls["watches"], overseer.calls["judge"]) == (1, 12, 6)
+    # every state the service took was asked about: car-1's six and car-0's, less those a newer car-0 state replaced
+    # in the inbox while car-1 (with its token) was served first
+    inbox = service.inbox.counters
+    assert inbox.offered == 12 and inbox.dropped == 0
+    assert (overseer.calls["describe"], overseer.calls["watches"], overseer.calls["judge"]) == (1, 12 - inbox.superseded, 6)
