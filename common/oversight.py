@@ -24,19 +24,34 @@ class ExpertSettings:
     """Gains and thresholds of the lane-following expert."""
 
     kp_lateral: float = 1 / 0.6
-    """Lateral-speed command per metre of offset, 1/s."""
+    """Lateral-speed command per metre of offset, 1/s (up to `gain_speed`)."""
     kp_heading: float = 1 / 0.2
-    """Heading-rate command per radian of heading error, 1/s."""
+    """Heading-rate command per radian of heading error, 1/s (up to `gain_speed`)."""
+    gain_speed: float = 10.0
+    """Above this speed, m/s, both gains fall as gain_speed / speed: the corrections ask for the sideways
+    acceleration they would at this speed, so at the highway's 25 m/s the expert steers within the rate the
+    policy is held to (services/actor/steering_limit.py) and its labels are actions the policy may take
+    (this project's expert before: the same gains at every speed, which at 25 m/s swing across the lane under
+    that rate; 0 keeps them at every speed)."""
     tau_pursuit: float = 0.1
     """Look-ahead of the curvature feed-forward, s."""
     max_heading_command: float = math.pi / 4
     """Largest heading the expert aims relative to the lane, rad."""
+    max_lateral_speed: float = 1.5
+    """Largest speed across the lane the expert aims for, m/s: a lane change of 4 m takes ~3.5 s at
+    the highway's 25 m/s (this project's expert before: unbounded, so a lane change ran at full lock)."""
     brake_ttc_s: float = 3.0
     """Brake when time-to-collision with the car ahead drops below this, s."""
     brake_headway_s: float = 0.8
     """Brake when the gap ahead is shorter than this many seconds of travel (plus `brake_gap_m`)."""
     brake_gap_m: float = 2.0
     """Standstill gap the expert keeps to what is ahead, m."""
+    brake_release_ttc_s: float = 5.0
+    """Once braking, the expert keeps braking until time-to-collision is above this, s (hysteresis: one braking
+    step at 5 m/s² ends the bang-bang rule's reason, so without it the brake label flips every other step,
+    49 % of steps; equal to `brake_ttc_s` (and the headways equal): bang-bang, this project's expert before)."""
+    brake_release_headway_s: float = 1.2
+    """Once braking, the expert keeps braking until the gap ahead is longer than this many seconds of travel (plus `brake_gap_m`)."""
 
 
 @dataclass
@@ -166,7 +181,7 @@ def overseer_profile(name: str) -> OverseerSettings:
         # truck's policy is taken to hold its steering.
         return OverseerSettings(
             danger=DangerSettings(horizon_s=1.0, min_policy_s=1.5, ttc_s=2.5, min_gap_m=1.5, side_margin_m=0.2, policy_jerk_mps3=0.0, policy_bend_error=0.0),
-            expert=ExpertSettings(brake_ttc_s=3.0, brake_headway_s=0.8, brake_gap_m=1.7),
+            expert=ExpertSettings(brake_ttc_s=3.0, brake_headway_s=0.8, brake_gap_m=1.7, brake_release_ttc_s=3.0, brake_release_headway_s=0.8),
             handback_clearance_m=0.6,
         )
     raise ValueError(f"unknown overseer profile {name!r}; choose one of {OVERSEER_PROFILES}")

@@ -109,7 +109,7 @@ class DrivingEnv(gym.Env):
         self._rng = np.random.default_rng(seed)
         frame, _ = self._env.reset(seed=seed)
         self._frames.reset()
-        self._frames.push(frame[0])
+        self._frames.push(self._camera(frame[0]))
         self._time = 0.0
         self._distance = 0.0
         self._steps = 0
@@ -127,7 +127,7 @@ class DrivingEnv(gym.Env):
         accel = self._speed_control(float(ego.speed), brake=action[1] >= 0.5)
         normalized = np.array([accel / 5.0, action[0] * self.settings.max_steering / (math.pi / 4)])
         frame, _, _, _, _ = self._env.step(normalized)
-        self._frames.push(frame[0])
+        self._frames.push(self._camera(frame[0]))
         self._time += self.settings.dt
         self._steps += 1
         self._distance += float(np.linalg.norm(np.asarray(ego.position) - before))
@@ -177,14 +177,16 @@ class DrivingEnv(gym.Env):
 
     def _highway_config(self) -> dict:
         s = self.settings
+        along, across = s.supersampling
         config = {
             "observation": {
                 "type": "GrayscaleObservation",
-                "observation_shape": (s.frame_size, s.frame_size),
+                # Drawn at render_scaling, then averaged down to frame_size × frame_size (`_camera`).
+                "observation_shape": (s.frame_size * along, s.frame_size * across),
                 "stack_size": 1,
                 "weights": [0.2989, 0.5870, 0.1140],
-                "scaling": s.scaling,
-                "centering_position": [0.3, 0.5] if s.scenario == "highway" else [0.5, 0.5],
+                "scaling": s.render_scaling,
+                "centering_position": [s.ego_at, 0.5],
             },
             "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True},
             "policy_frequency": s.policy_hz,
@@ -197,6 +199,16 @@ class DrivingEnv(gym.Env):
         else:
             config.update(other_vehicles=s.traffic)
         return config
+
+    def _camera(self, rendered: np.ndarray) -> np.ndarray:
+        """The frame from the rendered grayscale image [along, across]: each block of
+        `WorldSettings.supersampling` pixels averaged into one (anti-aliasing), rounded to uint8."""
+        along, across = self.settings.supersampling
+        if along == across == 1:
+            return rendered
+        n = self.settings.frame_size
+        blocks = rendered.reshape(n, along, n, across).astype(np.float32)
+        return np.rint(blocks.mean(axis=(1, 3))).astype(np.uint8)
 
     def _speed_control(self, speed: float, brake: bool) -> float:
         """Acceleration: a P controller on the target speed, or a full stop when braking."""

@@ -65,12 +65,18 @@ class CleanExpert:
     def __init__(self, expert):
         self.expert = expert
         self.features = None
+        self.braking = False
+        """Whether it braked at the last step: the expert's brake holds on until the road is clear (hysteresis)."""
 
     def reset(self) -> None:
-        self.features = None
+        self.features, self.braking = None, False
 
     def act(self, _policy_input: dict) -> np.ndarray:
-        return self.expert.act(self.features) if self.features is not None else np.zeros(2, dtype=np.float32)
+        if self.features is None:
+            return np.zeros(2, dtype=np.float32)
+        action = self.expert.act(self.features, braking=self.braking)
+        self.braking = bool(action[1] >= 0.5)
+        return action
 
     def watching(self, on_step=None):
         """An actor's `on_step` that keeps the next step's features (and calls `on_step` too)."""

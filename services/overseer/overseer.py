@@ -35,6 +35,8 @@ class _Watch:
     start_at: int | None = None
     safe_steps: int = 0
     danger_streak: int = 0
+    braking: bool = False
+    """Whether the expert would have braked at the last step (its brake's hysteresis), followed whoever drove."""
 
 
 class Overseer:
@@ -62,7 +64,7 @@ class Overseer:
         (iteration 0's demonstrations), while the takeover logic runs on as usual."""
         w = self._watch(vehicle_id)
         if episode != w.episode or w.rng is None:
-            w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps, w.danger_streak = episode, -1, False, None, 0, 0
+            w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps, w.danger_streak, w.braking = episode, -1, False, None, 0, 0, False
             w.rng = np.random.default_rng([self.settings.seed, zlib.crc32(vehicle_id.encode()), episode])
         if f.step <= w.last_step:
             raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
@@ -84,7 +86,8 @@ class Overseer:
                 # The step the takeover starts on counts towards the hold if it is safe.
                 w.takeover, w.start_at, w.safe_steps = True, None, int(safe)
         takeover = w.takeover or demonstrate
-        action = self.expert.act(f) if takeover else None
+        action = self.expert.act(f, braking=w.braking) if takeover else None
+        w.braking = self.expert.brake(f, w.braking) > 0.5
         return Verdict(episode=episode, step=f.step, takeover=takeover, danger=danger, action=action)
 
     def forget(self, vehicle_id: str) -> None:

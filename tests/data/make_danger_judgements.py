@@ -70,6 +70,16 @@ def made_up_steps(n: int = CASES) -> list[dict]:
     return steps
 
 
+def as_recorded(settings):
+    """The profile with the expert of the recording: its gains at every speed, no cap on the speed it aims across
+    the lane, a bang-bang brake (what the expert has gained since is no part of the rewrite this pins)."""
+    e = settings.expert
+    expert = dataclasses.replace(
+        e, gain_speed=0.0, max_lateral_speed=float("inf"), brake_release_ttc_s=e.brake_ttc_s, brake_release_headway_s=e.brake_headway_s
+    )
+    return dataclasses.replace(settings, expert=expert)
+
+
 def judgements(steps: list[dict]) -> list[dict]:
     """For each profile and step: [profile, step, the danger judgement's reason (or None), the expert's action,
     and its steering with the car shifted half a metre and its heading error mirrored]."""
@@ -80,7 +90,7 @@ def judgements(steps: list[dict]) -> list[dict]:
 
     out = []
     for profile in PROFILES:
-        overseer = Overseer(overseer_profile(profile))
+        overseer = Overseer(as_recorded(overseer_profile(profile)))
         s, dt = overseer.settings, overseer.dt
         reaction = s.danger.reaction_steps(s.delay, dt)
         for d in steps:
