@@ -65,11 +65,13 @@ class BacktrackSettings:
 class NoiseSettings:
     """Steering noise of the demonstrations."""
 
-    std: float = 0.05
-    """Gaussian steering jitter every step (steer units)."""
+    std: float = 0.02
+    """Gaussian steering jitter every step (steer units; this project's before: 0.05)."""
     kick_probability: float = 0.04
     """Chance per step that a held kick starts."""
-    kick_size: float = 0.4
-    """Largest kick, steer units (uniform in ±kick_size)."""
-    kick_steps: tuple[int, int] = (2, 5)
-    """A kick lasts this many steps (inclusive range)."""
+    kick_size: float = 0.15
+    """Largest kick, steer units (uniform in ±kick_size). At 25 m/s a kick of 0.15 held for a second moves
+    the car ~1 m across its lane, the drift a cloned policy shows; this project's before: 0.4, sized for an
+    expert that corrected at full lock, which its gentler successor cannot catch before the road's edge."""
+    kick_steps: tuple[int, int] = (3, 6)
+    """A kick lasts this many steps (inclusive range; before: 2 to 5)."""

@@ -42,14 +42,16 @@ class BatchRecipe:
     """Which steps the triplet's negative o_r may not be (`NegativeSampling`)."""
     pin_memory: bool = False
     """Page-locked tensors, for non-blocking copies to a GPU."""
+    command_balance: float = 0.0
+    """The share of the batch drawn with every command equally likely (`LearnerSettings.command_balance`)."""
 
 
 def draw_batch(recipe: BatchRecipe, sampler: Sampler, rng: np.random.Generator, augment_rng: torch.Generator) -> dict[str, torch.Tensor]:
     """One batch as CPU tensors: frames uint8 (randomly shifted when ``augment_pad``), the rest as sampled."""
     if recipe.policy == "subgoal":
-        arrays = sampler.sample_subgoal(recipe.batch_size, recipe.k, rng, recipe.negatives)
+        arrays = sampler.sample_subgoal(recipe.batch_size, recipe.k, rng, recipe.negatives, recipe.command_balance)
     else:
-        arrays = sampler.sample_branched(recipe.batch_size, rng)
+        arrays = sampler.sample_branched(recipe.batch_size, rng, recipe.command_balance)
     out = {}
     # The sampler's key order fixes the order of the augmentation draws (t, then t+k, then r).
     for name, value in arrays.items():

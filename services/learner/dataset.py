@@ -495,16 +495,24 @@ class Sampler:
         """How many (segment, t) a batch with horizon k draws from (k = 0: the branched policy's)."""
         return len(self._index(k)[1])
 
-    def sample_branched(self, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def steer_variance(self) -> float:
+        """The variance of the steering labels of the labelled steps (0 with fewer than two)."""
+        labelled = np.concatenate([seg.label[seg.labelled, 0] for seg in self._segments]) if self._segments else np.empty(0)
+        return float(labelled.var()) if labelled.size > 1 else 0.0
+
+    def sample_branched(self, batch: int, rng: np.random.Generator, balance: float = 0.0) -> dict[str, np.ndarray]:
         """A batch for the branched policy.
 
         frames_t uint8 [B, S, H, W], speed_t float32 [B], command_t int64 [B],
         label_t float32 [B, 2]; segment, t int64 [B] say where each sample came from
         (the segment's position in insertion order, and its step index in it).
+        `balance`: the share of the batch drawn with every command present equally likely.
         """
-        return self._branched_at(*self._draw(batch, 0, rng))
+        return self._branched_at(*self._draw(batch, 0, rng, balance))
 
-    def sample_subgoal(self, batch: int, k: int, rng: np.random.Generator, negatives: NegativeSampling | str = NegativeSampling.NEAR) -> dict[str, np.ndarray]:
+    def sample_subgoal(
+        self, batch: int, k: int, rng: np.random.Generator, negatives: NegativeSampling | str = NegativeSampling.NEAR, balance: float = 0.0
+    ) -> dict[str, np.ndarray]:
         """`sample_branched`'s arrays for t with t + k in the segment, plus o_{t+k} and a random o_r.
 
         Adds frames_tk, speed_tk (step t + k of the same segment), frames_r, speed_r
@@ -513,7 +521,7 @@ class Sampler:
         """
         if not _is_int(k) or k < 1:
             raise ValueError(f"sub-goal horizon k must be an integer >= 1, got {k!r}")
-        pos, t = self._draw(batch, k, rng)
+        pos, t = self._draw(batch, k, rng, balance)
         out = self._branched_at(pos, t)
         out.update(self._gather(pos, t + k, "tk"))
         r_pos, r_t = self._draw_negatives(pos, t + k, rng, negative_radius(negatives, k))
@@ -556,15 +564,27 @@ class Sampler:
             self._eligible[k] = (pos, t)
         return self._eligible[k]
 
-    def _draw(self, batch: int, k: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def _draw(self, batch: int, k: int, rng: np.random.Generator, balance: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         if not _is_int(batch) or batch < 1:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         pos, t = self._index(k)
         if len(t) == 0:
             need = "labelled steps" if k == 0 else f"labelled steps t with t + {k} inside their segment"
             raise NothingToSample(f"no {need} among {len(self._segments)} segments ({self._n_steps} steps)")
-        j = rng.integers(0, len(t), size=batch)
+        balanced = int(round(balance * batch))
+        j = rng.integers(0, len(t), size=batch - balanced)
+        if balanced:
+            j = np.concatenate([j, self._balanced(pos.values, t.values, balanced, rng)])
         return pos.values[j], t.values[j]
+
+    def _balanced(self, pos: np.ndarray, t: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """`n` indices into the eligible (pos, t): a command drawn uniformly among those present, then one of its steps."""
+        commands = self._command.values[self._starts.values[pos] + t]
+        present, counts = np.unique(commands, return_counts=True)
+        which = rng.integers(0, len(present), size=n)
+        order = np.argsort(commands, kind="stable")  # the eligible indices grouped by command, in the order of `present`
+        firsts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        return order[firsts[which] + (rng.random(n) * counts[which]).astype(np.int64)]
 
     def _gather(self, pos: np.ndarray, t: np.ndarray, suffix: str) -> dict[str, np.ndarray]:
         assert self._shape is not None, "sampling needs a segment, which sets the shape"

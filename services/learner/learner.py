@@ -59,6 +59,9 @@ from services.learner.settings import LearnerSettings
 
 log = logging.getLogger(__name__)
 
+MIN_STEER_VARIANCE = 1e-6
+"""Below this variance of the steering labels (full lock²) the automatic steer weight stays 1: nothing to balance."""
+
 
 class Learner:
     """Trains one policy from the segments it is given; see the module docstring."""
@@ -77,12 +80,13 @@ class Learner:
             # Module.to takes memory_format at run time (it parses its arguments as Tensor.to does); its typed overloads leave it out.
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.optimizer = adam(self.model.parameters(), s.lr, self.device, self.dtype)
-        self.recipe = BatchRecipe(s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda")
+        self.recipe = BatchRecipe(s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda", command_balance=s.command_balance)
         self.prefetch = prefetch_depth(s.prefetch, self.device)
         log.info("learner trains on %s in %s", self.device, precision_name(self.dtype))
         self.store = store
         self.sampler = canonical_sampler(store)
         self._sampler_stale = False
+        self._steer_weight: float | None = None
         self.rng = np.random.default_rng(s.seed)
         self.augment_rng = torch.Generator().manual_seed(s.seed)
         self.version = -1
@@ -108,7 +112,7 @@ class Learner:
         batch = {name: t.to(self.device, non_blocking=True) for name, t in batch.items()}
         self.model.train()
         with autocast(self.device, self.dtype):
-            total, terms = LOSSES[self.settings.policy](self.model, batch, steer_weight=self.settings.steer_weight)
+            total, terms = LOSSES[self.settings.policy](self.model, batch, steer_weight=self.steer_weight)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()
@@ -229,7 +233,19 @@ class Learner:
         if not self._sampler_stale:
             return False
         self.sampler, self._sampler_stale = canonical_sampler(self.store), False
+        self._steer_weight = None
         return True
+
+    @property
+    def steer_weight(self) -> float:
+        """The steering term's weight: `LearnerSettings.steer_weight`, or where that is 0 one over the variance of
+        the data set's steering labels (computed once per sampler; 1 while they do not vary)."""
+        if self.settings.steer_weight > 0:
+            return self.settings.steer_weight
+        if self._steer_weight is None:
+            variance = self.sampler.steer_variance()
+            self._steer_weight = 1.0 / variance if variance > MIN_STEER_VARIANCE else 1.0
+        return self._steer_weight
 
     def _draw(self) -> dict[str, torch.Tensor]:
         return draw_batch(self.recipe, self.sampler, self.rng, self.augment_rng)

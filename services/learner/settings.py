@@ -90,12 +90,16 @@ class LearnerSettings:
     """When above 0, each later round trains this many passes over the labelled frames
     (batches of `batch_size`) if that is more than `train-steps`, so the training grows with
     the data set; 0 keeps the fixed `train-steps` whatever the data size."""
-    steer_weight: float = 1.0
-    """Weight of the steering term in L_Bottom = BCE(brake) + w·(steer − ŝteer)² (the paper's 1).
-    On the highway the expert's steering varies by ~0.03 (full lock²) while the brake's
-    cross-entropy starts at ~0.6, so at 1 the steering barely trains."""
-    augment_pad: int = 4
-    """Random-shift augmentation, pixels (0 turns it off)."""
+    steer_weight: float = 0.0
+    """Weight of the steering term in L_Bottom = BCE(brake) + w·(steer − ŝteer)² (the paper's 1); 0: one over the
+    variance of the data set's steering labels, so that the steering term starts near 1 like the brake's
+    cross-entropy (on the highway the labels vary by ~0.003 full lock², so at 1 the steering barely trains)."""
+    command_balance: float = 0.5
+    """The share of each batch drawn with every command equally likely (then a step of that command uniformly);
+    the rest uniformly over all steps. Lane changes are ~3 % of the highway's steps each; 0: uniform (the paper)."""
+    augment_pad: int = 0
+    """Random-shift augmentation, pixels (0 turns it off; this project's default before: 4, which is ±1 m across
+    the road at 4 px/m, more than the offsets the expert steers by)."""
     negatives: NegativeSampling = NegativeSampling.NEAR
     """The triplet's random frame o_r: near keeps it more than k steps from o_{t+k} in the
     same episode, target only excludes o_{t+k} (the paper's τ ≠ t + k), any allows any step."""
@@ -126,8 +130,10 @@ class LearnerSettings:
             raise ValueError("bc_steps, steps_per_iteration (train steps), train_epochs, augment_pad and prefetch cannot be negative")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
-        if not self.steer_weight > 0:
-            raise ValueError(f"steer_weight must be positive, got {self.steer_weight}")
+        if not self.steer_weight >= 0:
+            raise ValueError(f"steer_weight must be positive, or 0 for one over the labels' variance, got {self.steer_weight}")
+        if not 0.0 <= self.command_balance <= 1.0:
+            raise ValueError(f"command_balance must be a share in [0, 1], got {self.command_balance}")
 
     def resolved(self) -> LearnerSettings:
         """The model settings follow the learner's policy choice."""
