@@ -80,7 +80,9 @@ class Learner:
             # Module.to takes memory_format at run time (it parses its arguments as Tensor.to does); its typed overloads leave it out.
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.optimizer = adam(self.model.parameters(), s.lr, self.device, self.dtype)
-        self.recipe = BatchRecipe(s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda", command_balance=s.command_balance)
+        self.recipe = BatchRecipe(
+            s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda", command_balance=s.command_balance
+        )
         self.prefetch = prefetch_depth(s.prefetch, self.device)
         log.info("learner trains on %s in %s", self.device, precision_name(self.dtype))
         self.store = store
