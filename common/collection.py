@@ -16,10 +16,19 @@ import enum
 from dataclasses import dataclass
 from typing import Literal, get_args
 
-Mode = Literal["demo", "col", "lbb"]
+Mode = Literal["demo", "col", "lbb", "dagger", "lfd"]
 """demo: every step (the expert demonstrating); col (Cycle-of-Learning): the expert's
-steps; lbb (Learning by Backtracking): the expert's steps plus the backtracked ones."""
+steps; lbb (Learning by Backtracking): the expert's steps plus the backtracked ones;
+and two references the paper does not run: dagger (every step, labelled with the
+expert's action at the state the policy reached: the ceiling of learning from the
+policy's own states) and lfd (the expert demonstrates every iteration: learning from
+demonstrations alone, the reference for data efficiency)."""
 MODES: tuple[str, ...] = get_args(Mode)
+PAPER_MODES: tuple[str, ...] = ("demo", "col", "lbb")
+"""The paper's three modes; `lfi rollout` counts what each would keep."""
+IN_PROCESS_MODES: tuple[str, ...] = ("dagger", "lfd")
+"""Reference modes only the one-process experiment runs (`lfi experiment`, `lfi sweep`): dagger asks the
+overseer's expert for its action at every step, which only a simulated overseer in the same process gives."""
 
 
 class CollectionMode(enum.StrEnum):
@@ -28,6 +37,8 @@ class CollectionMode(enum.StrEnum):
     demo = "demo"
     col = "col"
     lbb = "lbb"
+    dagger = "dagger"
+    lfd = "lfd"
 
 
 assert tuple(CollectionMode) == MODES, "CollectionMode and Mode must name the same modes"
@@ -38,7 +49,7 @@ class BacktrackSettings:
     """How the actor turns its steps into training segments."""
 
     mode: str = "lbb"
-    """Collection mode: demo, col or lbb."""
+    """Collection mode: demo, col, lbb, dagger or lfd."""
     m: int = 5
     """M: policy steps before a takeover that are relabelled (lbb)."""
     m_post: int | None = None

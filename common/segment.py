@@ -24,7 +24,7 @@ class Segment:
     actor_id: str
     episode: int
     mode: str
-    """Collection mode that cut it: demo, col or lbb."""
+    """Collection mode that cut it: demo, col, lbb, dagger or lfd."""
     stack: int
     """Frames per observation."""
     steps: np.ndarray

@@ -71,6 +71,10 @@ class LocalOverseerLink:
     def send(self, episode: int, features: Features, demonstrate: bool = False) -> None:
         self._verdict = self.overseer.judge(self.vehicle_id, episode, features, demonstrate)
 
+    def opinion(self) -> np.ndarray | None:
+        """The expert's action at the step just judged, whoever drives it (the dagger mode's label)."""
+        return self.overseer.opinion(self.vehicle_id)
+
     def receive(self, episode: int, step: int) -> Verdict:
         v = self._verdict
         if v is None or v.episode != episode or v.step != step:
@@ -120,6 +124,7 @@ class Actor:
         demonstration: SteeringNoise | None = None,
         silence_s: float = 0.4,
         steering_limit: SteeringLimit | None = None,
+        ask_expert: bool = False,
     ):
         self.actor_id = actor_id
         self.vehicle = vehicle
@@ -139,6 +144,9 @@ class Actor:
         self.steering_limit = steering_limit
         """Holds the policy's steering to the rate the overseer's danger judgement assumes
         (services/actor/steering_limit.py); None leaves it unheld."""
+        self.ask_expert = ask_expert
+        """Record the expert's action at every step the policy drives (`Step.expert_opinion`, the dagger mode's
+        label); needs an overseer link with `opinion()` (the simulated overseer in the same process)."""
         self.metrics = MetricsTracker()
         self.unusable_actions = 0
         """Steps whose policy action no vehicle may take (non-finite, out of range): braked instead."""
@@ -211,6 +219,7 @@ class Actor:
                     expert_action, action = action, validate_action(self.demonstration.apply(action))
             else:
                 action, driver = self._held(policy_action, previous_steer, features), DRIVER_POLICY
+            opinion = self.overseer.opinion() if self.ask_expert and driver == DRIVER_POLICY else None
             applied = self.vehicle.send_action(action)
             previous_steer = float(np.asarray(applied)[STEER])
             step = Step(
@@ -224,6 +233,7 @@ class Actor:
                 sim_time=features.sim_time,
                 distance=features.distance,
                 expert_action=expert_action,
+                expert_opinion=opinion,
             )
             for adder in self.adders:
                 adder.add(step)

@@ -17,6 +17,9 @@ Modes (`common.collection.Mode`):
 - ``lbb`` (Learning by Backtracking): the expert's steps, plus up to M policy steps
   before each takeover relabelled by `backtrack` towards the expert's first action,
   plus M' policy steps after it labelled with what was executed.
+- ``dagger``: every step, labelled with the expert's action: its own where it drove,
+  what it would have done (`Step.expert_opinion`) where the policy drove.
+- ``lfd``: as ``demo`` (its drives are the expert's demonstrations).
 
 Every segment carries k steps of unlabelled look-ahead after its last labelled step
 (fewer at the end of an episode, never across it). Takeovers close enough that their
@@ -66,6 +69,9 @@ class Step:
     expert_action: np.ndarray | None = None
     """What the expert meant when it drove, if not exactly `action`: a demonstration with
     injected steering noise executes the noisy action but is labelled with the clean one."""
+
+    expert_opinion: np.ndarray | None = None
+    """What the expert would have done at a step the policy drove (the dagger mode's label), where asked."""
 
     @property
     def target(self) -> np.ndarray:
@@ -132,22 +138,24 @@ class Backtracker:
         self._last = step.step
         self._buffer[step.step] = step
         mode = self.settings.mode
-        if mode == "demo":
+        if mode in ("demo", "lfd"):
             self._add_demo(step)
+        elif mode == "dagger":
+            self._add_dagger(step)
         elif step.driver == DRIVER_EXPERT:
             self._add_expert(step)
         elif self._open is not None:
             self._add_after_takeover(self._open, step)
-        if self._open is not None and mode != "demo":
+        if self._open is not None and mode in ("col", "lbb"):
             self._send_final_piece(self._open)
         self._emit_ready()
         self._trim()
 
     def reset(self) -> None:
         """End the episode: send what is pending with the look-ahead that exists."""
-        if self._open is not None:
+        if self._open is not None and self._open.labels:
             self._waiting.append(self._open)
-            self._open = None
+        self._open = None
         for cut in self._waiting:
             self._emit(cut, end=self._last)
         self._waiting = []
@@ -160,6 +168,18 @@ class Backtracker:
             self._open = _Cut(start=step.step)
         self._open.labels[step.step] = (step.target, False)
         if len(self._open.labels) >= self.settings.demo_segment_steps:
+            self._waiting.append(self._open)
+            self._open = None
+
+    def _add_dagger(self, step: Step) -> None:
+        """Every step, labelled with the expert's action: its own where it drove, its opinion where the policy did
+        (a policy step without one stays unlabelled context)."""
+        if self._open is None:
+            self._open = _Cut(start=step.step)
+        label = step.target if step.driver == DRIVER_EXPERT else step.expert_opinion
+        if label is not None:
+            self._open.labels[step.step] = (label, False)
+        if step.step - self._open.start + 1 >= self.settings.demo_segment_steps and self._open.labels:
             self._waiting.append(self._open)
             self._open = None
 

@@ -146,14 +146,16 @@ def run_iteration(s: ExperimentSettings, learner: Learner, iteration: int) -> di
     if steps is not None:
         policy.track_subgoals(s.k)
     log.info("iteration %d: version %d drives for %.1f simulated minutes (%s)", iteration, version, s.minutes_per_iteration, s.collect)
+    lfd = s.collect == "lfd"  # the reference: the expert demonstrates, as at iteration 0, and the policy is only scored
     metrics, kept = drive(
         s,
         learner,
-        policy,
+        ZeroPolicy() if lfd else policy,
         seed=iteration_seed(s.seed, iteration),
         minutes=s.minutes_per_iteration,
         backtrack=s.backtrack,
         overseer=s.overseer,
+        noise=SteeringNoise(s.noise, seed=iteration_seed(s.seed, iteration)) if lfd else None,
         on_step=None if steps is None else steps.on_step,
     )
     if steps is not None:
@@ -190,7 +192,8 @@ def drive(s, learner, policy, seed, minutes, backtrack, overseer, noise=None, on
     adder = Backtracker(backtrack, sink=kept, actor_id=ACTOR_ID)
     limit = policy_steering_limit(overseer.danger.policy_jerk_mps3, vehicle.control_hz)
     link = LocalOverseerLink(Overseer(overseer), ACTOR_ID)
-    actor = Actor(ACTOR_ID, vehicle, policy, link, [adder], on_step=on_step, demonstration=noise, steering_limit=limit)
+    ask = backtrack.mode == "dagger"
+    actor = Actor(ACTOR_ID, vehicle, policy, link, [adder], on_step=on_step, demonstration=noise, steering_limit=limit, ask_expert=ask)
     try:
         return actor.run(minutes * 60.0), kept
     finally:

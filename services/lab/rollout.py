@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from common.backends import BACKEND_KINDS, BackendName, SimulatorName, TruckScenario
-from common.collection import MODES, BacktrackSettings
+from common.collection import PAPER_MODES, BacktrackSettings
 from common.oversight import OverseerSettings, overseer_profile
 from common.settings import flag, only
 from common.world import Scenario, WorldSettings
@@ -97,7 +97,7 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
     world = settings.world
     vehicle = make_vehicle(BackendSettings(backend=BackendName(settings.backend), world=world, truck_scenario=settings.truck_scenario), seed=world.seed)
     overseer_settings = dataclasses.replace(settings.overseer, policy_hz=vehicle.control_hz, seed=world.seed)
-    kept = dict.fromkeys(MODES, 0)
+    kept = dict.fromkeys(PAPER_MODES, 0)
 
     def counter(mode):
         def sink(segment):
@@ -105,7 +105,7 @@ def rollout(settings: RolloutSettings, on_step=None) -> RolloutMetrics:
 
         return sink
 
-    adders = [Backtracker(dataclasses.replace(settings.backtrack, mode=m), counter(m), "rollout") for m in MODES]
+    adders = [Backtracker(dataclasses.replace(settings.backtrack, mode=m), counter(m), "rollout") for m in PAPER_MODES]
     if settings.policy == ScriptedDriver.expert:
         policy = CleanExpert(Expert(overseer_settings.expert))
         on_step = policy.watching(on_step)

@@ -55,7 +55,7 @@ from common.backends import BackendName, SimulatorName
 from common.bus import BusSettings
 from common.credentials import SECRETS_NAME, Secrets
 from common.settings import CONFIG_NAME, dump, flag, without
-from services.learner.settings import ExperimentSettings, LearnerServiceSettings
+from services.learner.settings import ExperimentSettings, LearnerServiceSettings, refuse_on_the_bus
 
 if TYPE_CHECKING:
     from services.lab.cluster import Cluster
@@ -109,6 +109,7 @@ class UpSettings:
     def __post_init__(self):
         if self.actors < 1:
             raise ValueError("--actors must be at least 1")
+        refuse_on_the_bus(self.experiment.collect)
         if self.experiment.backend not in tuple(SimulatorName):
             raise ValueError(
                 f"--backend {self.experiment.backend}: lfi up starts simulated actors ({', '.join(SimulatorName)}); "

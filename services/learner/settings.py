@@ -27,7 +27,7 @@ from pathlib import Path
 from common import keys
 from common.backends import BackendName, TruckScenario, backend_kind
 from common.bus import BusSettings
-from common.collection import BacktrackSettings, CollectionMode, NoiseSettings
+from common.collection import IN_PROCESS_MODES, BacktrackSettings, CollectionMode, NoiseSettings
 from common.model_settings import ModelSettings
 from common.oversight import OverseerSettings, overseer_profile
 from common.policy_kind import PolicyKind
@@ -152,7 +152,8 @@ class ExperimentSettings:
     policy: PolicyKind = PolicyKind.subgoal
     """subgoal (the paper's hierarchy) or branched (Codevilla et al.)."""
     collect: CollectionMode = CollectionMode.lbb
-    """Collection mode after iteration 0: demo, col or lbb (learning by backtracking)."""
+    """Collection mode after iteration 0: demo, col or lbb (learning by backtracking), or a reference of one process:
+    dagger (the expert labels every step the policy drives) or lfd (the expert demonstrates every iteration)."""
     k: int = 5
     """Sub-goal horizon k, steps (the paper's best: 5); also the look-ahead kept in every segment."""
     iterations: int = 4
@@ -287,6 +288,7 @@ class LearnerServiceSettings:
     def __post_init__(self):
         if self.experiment.run is not None:
             keys.validate_name(self.experiment.run, "run")  # the bus's key space lfi/<run>
+        refuse_on_the_bus(self.experiment.collect)
         if self.min_actors < 0 or self.publish_every < 1 or not self.phase_timeout_s > 0 or not self.disk_full_wait_s > 0 or self.phase_attempts < 1:
             raise ValueError("min_actors must be >= 0, publish_every >= 1, phase_timeout_s and disk_full_wait_s positive and phase_attempts >= 1")
         if not (self.publish_interval_s >= 0 and math.isfinite(self.publish_interval_s)):
@@ -299,6 +301,12 @@ class LearnerServiceSettings:
 
     def resolved(self) -> LearnerServiceSettings:
         return dataclasses.replace(self, experiment=self.experiment.resolved())
+
+
+def refuse_on_the_bus(collect: str) -> None:
+    """The reference modes run in one process only (`common.collection.IN_PROCESS_MODES`): a clear error on the bus."""
+    if collect in IN_PROCESS_MODES:
+        raise ValueError(f"--collect {collect} is a reference mode of lfi experiment and lfi sweep (one process); on the bus choose demo, col or lbb")
 
 
 def resolves(settings: ExperimentSettings | LearnerServiceSettings, _chosen: frozenset[str]) -> None:

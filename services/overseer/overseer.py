@@ -37,6 +37,8 @@ class _Watch:
     danger_streak: int = 0
     braking: bool = False
     """Whether the expert would have braked at the last step (its brake's hysteresis), followed whoever drove."""
+    opinion: np.ndarray | None = None
+    """The expert's action at the last step judged, whoever drove it (the dagger mode's label)."""
 
 
 class Overseer:
@@ -86,9 +88,15 @@ class Overseer:
                 # The step the takeover starts on counts towards the hold if it is safe.
                 w.takeover, w.start_at, w.safe_steps = True, None, int(safe)
         takeover = w.takeover or demonstrate
-        action = self.expert.act(f, braking=w.braking) if takeover else None
-        w.braking = self.expert.brake(f, w.braking) > 0.5
+        w.opinion = self.expert.act(f, braking=w.braking)
+        w.braking = bool(w.opinion[1] >= 0.5)
+        action = w.opinion if takeover else None
         return Verdict(episode=episode, step=f.step, takeover=takeover, danger=danger, action=action)
+
+    def opinion(self, vehicle_id: str) -> np.ndarray | None:
+        """The expert's action at the last step judged of `vehicle_id`, whoever drove it (None before any)."""
+        w = self._watches.get(vehicle_id)
+        return None if w is None or w.opinion is None else w.opinion.copy()
 
     def forget(self, vehicle_id: str) -> None:
         """Drop a vehicle that has gone (its state would otherwise linger)."""

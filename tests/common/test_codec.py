@@ -258,7 +258,7 @@ MALFORMED = {
     "bool byte 2": (decode_segment, repack(SEGMENT, _bool_byte_2), "bytes other than 0 and 1"),
     "NaN in segment": (decode_segment, repack(SEGMENT, _speed_nan), "speed has non-finite values"),
     "array as list": (decode_segment, repack(SEGMENT, _set("speed", [1.0] * 12)), "segment.speed: Expected `object`, got `array`"),
-    "unknown mode": (decode_segment, repack(SEGMENT, _set("mode", "dagger")), "segment.mode: Invalid enum value 'dagger'"),
+    "unknown mode": (decode_segment, repack(SEGMENT, _set("mode", "hg-dagger")), "segment.mode: Invalid enum value 'hg-dagger'"),
     "stack too big": (decode_segment, repack(SEGMENT, _set("stack", 99)), "segment.stack: Expected `int` <= 16"),
     "stack disagrees with frames": (decode_segment, repack(SEGMENT, _set("stack", 2)), "segment frames: expected"),
     "extension type": (

@@ -219,3 +219,29 @@ def test_a_long_takeover_reaches_the_sink_within_piece_steps_of_its_start():
     assert (out[0].steps[0], labelled_steps(out[0])[-1], sent_at[0]) == (7, 16, 18)
     assert [labelled_steps(s)[0] for s in out] == [7, 17, 27, 37, 47, 57, 67]
     assert sum(s.n_labelled for s in out) == 3 + 60 + 2
+
+
+def test_dagger_labels_every_step_with_the_experts_action_where_it_has_one():
+    """The policy's steps carry the expert's opinion (what it would have done there); its own steps their action;
+    a policy step with no opinion stays unlabelled context."""
+    out = []
+    bt = Backtracker(BacktrackSettings(mode="dagger", k=2, demo_segment_steps=5), out.append, actor_id="car")
+    bt.add_first(0)
+    for t, d in enumerate("ppeepppp"):
+        expert = d == "e"
+        opinion = None if t == 6 else np.array([0.01 * t, 1.0], np.float32)
+        action = np.array([-0.5, 1.0] if expert else [0.3, 0.0], np.float32)
+        bt.add(Step(t, obs(t), 10.0, 0, action, DRIVER_EXPERT if expert else DRIVER_POLICY, 7, 0.2 * t, 2.0 * t, expert_opinion=None if expert else opinion))
+    bt.reset()
+    assert [seg.segment_id for seg in out] == ["car/0/0", "car/0/5"] and out[0].mode == "dagger"
+    first, second = out
+    assert labelled_steps(first) == [0, 1, 2, 3, 4] and labelled_steps(second) == [5, 7]
+    labels = first.label[first.labelled]
+    np.testing.assert_allclose(labels[:, 0], [0.0, 0.01, -0.5, -0.5, 0.04], atol=1e-6)
+    assert labels[:, 1].tolist() == [1.0] * 5  # the expert's brake, not the policy's
+    np.testing.assert_allclose(first.action[:2], [[0.3, 0.0], [0.3, 0.0]])  # what was executed is kept apart
+
+
+def test_lfd_cuts_as_demo():
+    (seg,) = run("eeee", BacktrackSettings(mode="lfd", k=1))
+    assert seg.mode == "lfd" and labelled_steps(seg) == [0, 1, 2, 3]

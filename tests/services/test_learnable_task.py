@@ -14,7 +14,7 @@ from common.world import WorldSettings
 from factories import make_segment
 from services.actor.highway import DrivingEnv
 from services.actor.steering_limit import policy_steering_limit
-from services.learner.dataset import Sampler
+from services.learner.dataset import Sampler, SegmentStore
 from services.overseer.expert import Expert
 
 STEP = Features(
@@ -123,7 +123,6 @@ def test_balanced_batches_draw_every_command_equally_and_balance_zero_draws_as_b
 
 
 def test_the_automatic_steer_weight_is_one_over_the_labels_variance(tmp_path):
-    from services.learner.dataset import SegmentStore
     from services.learner.learner import Learner, LearnerSettings
 
     segments = [make_segment(i, n=30, hw=(36, 36)) for i in range(4)]
@@ -136,3 +135,41 @@ def test_the_automatic_steer_weight_is_one_over_the_labels_variance(tmp_path):
         fixed = Learner(LearnerSettings(policy="branched", threads=1, steer_weight=3.0), store)
         assert fixed.steer_weight == 3.0
     torch.set_num_threads(1)
+
+
+def reference_run(tmp_path, collect):
+    from services.lab.experiment import run_experiment
+    from services.learner.settings import ExperimentSettings, LearnerSettings
+
+    s = ExperimentSettings(
+        run=collect, runs_dir=str(tmp_path), policy="branched", collect=collect, k=2, iterations=2, minutes_per_iteration=0.2, bc_minutes=0.2, seed=3,
+        learner=LearnerSettings(bc_steps=2, steps_per_iteration=2, batch_size=8, threads=1),
+    )  # fmt: skip
+    lines = run_experiment(s)
+    with SegmentStore(tmp_path / collect / "dataset") as store:
+        driven = [seg for seg in store.segments() if seg.mode == collect]
+    return lines, driven
+
+
+def test_dagger_labels_the_policys_own_steps_with_the_experts_action(tmp_path):
+    lines, driven = reference_run(tmp_path, "dagger")
+    driver = np.concatenate([seg.driver[seg.labelled] for seg in driven])
+    labelled = sum(int(seg.labelled.sum()) for seg in driven)
+    # two drives (versions 0 and 1) of 0.2 min at 5 Hz: every step labelled but the look-ahead of an episode's end
+    assert labelled == sum(line["frames_added"] for line in lines) >= 0.9 * 120 and (driver == 0).sum() > 0
+    # where the policy drove, the label is the expert's brake (never the policy's own action, which a 2-step net
+    # does not share with the expert step by step)
+    policy_steps = np.concatenate([seg.label[seg.labelled & (seg.driver == 0)] for seg in driven])
+    executed = np.concatenate([seg.action[seg.labelled & (seg.driver == 0)] for seg in driven])
+    assert not np.allclose(policy_steps, executed)
+
+
+def test_lfd_demonstrates_every_iteration_and_the_bus_refuses_it(tmp_path):
+    from services.learner.settings import ExperimentSettings, LearnerServiceSettings
+
+    lines, driven = reference_run(tmp_path, "lfd")
+    assert driven and all((seg.driver == 1).all() for seg in driven)  # the expert drove every step
+    assert sum(line["frames_added"] for line in lines) == sum(int(seg.labelled.sum()) for seg in driven) >= 110
+    for collect in ("dagger", "lfd"):
+        with pytest.raises(ValueError, match="reference mode"):
+            LearnerServiceSettings(experiment=ExperimentSettings(collect=collect))
