@@ -10,7 +10,7 @@ import typer
 from common.options import settings_command
 from services.actor.cli import actor_command, estop_command
 from services.lab.bench import bench_command
-from services.lab.cli import experiment_command, rollout_command
+from services.lab.cli import evaluate_command, experiment_command, rollout_command
 from services.lab.credentials import CredentialsSettings, credentials_command
 from services.lab.fuzz_cli import fuzz_command
 from services.lab.sweep_cli import report_command, sweep_command
@@ -28,6 +28,7 @@ app = typer.Typer(
 )
 app.command("rollout")(rollout_command)
 app.command("experiment")(experiment_command)
+app.command("evaluate")(evaluate_command)
 app.command("sweep")(sweep_command)
 app.command("report")(report_command)
 app.command("router")(router_command)

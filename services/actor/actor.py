@@ -172,12 +172,13 @@ class Actor:
         held[STEER] = self.steering_limit.apply(float(policy_action[STEER]), previous_steer, features)
         return held
 
-    def run_episode(self, max_seconds: float = float("inf")) -> float:
-        """One episode (or its first `max_seconds`); returns the seconds driven.
+    def run_episode(self, max_seconds: float = float("inf"), seed: int | None = None) -> float:
+        """One episode (or its first `max_seconds`), reset with `seed` if given (else the vehicle's
+        next); returns the seconds driven.
 
         A real-time vehicle starts an episode only once the overseer has answered its
         first step (it stands braked until then), then keeps its control rate."""
-        ob = self.vehicle.start_episode()
+        ob = self.vehicle.start_episode(seed)
         episode = self.vehicle.episode
         features: Features = ob.features
         for adder in self.adders:

@@ -62,6 +62,8 @@ CURVATURE_PREVIEW_S = 0.1
 
 ENV_IDS = {"highway": "highway-v0", "racetrack": "racetrack-v0"}
 """The highway-env environment of each scenario (`common.world.SCENARIOS`)."""
+LANE_CHANGE_OUTCOMES = ("commanded", "completed", "abandoned")
+"""What `DrivingEnv.lane_changes` counts."""
 
 
 @dataclass
@@ -99,6 +101,7 @@ class DrivingEnv(gym.Env):
         self._distance = 0.0
         self._steps = 0
         self._yaw_rate = 0.0
+        self._lane_changes = dict.fromkeys(LANE_CHANGE_OUTCOMES, 0)
 
     # -- gymnasium API -------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -114,6 +117,7 @@ class DrivingEnv(gym.Env):
         self._distance = 0.0
         self._steps = 0
         self._yaw_rate = 0.0
+        self._lane_changes = dict.fromkeys(LANE_CHANGE_OUTCOMES, 0)
         lane = self._ego.lane_index[2]
         self._route = _Route(target_lane=lane, source_lane=lane, next_change_at=self._next_change_wait())
         features = self._features()
@@ -148,6 +152,12 @@ class DrivingEnv(gym.Env):
         Seeds identify episodes across restarts and iterations (segment ids are built
         from them), so give each actor and each iteration its own range of seeds."""
         return self._episode_seed
+
+    @property
+    def lane_changes(self) -> dict[str, int]:
+        """The planner's lane-change commands this episode: how many were given, and how many of them
+        the car completed (reached the target lane's centre) or abandoned (`lane_change_timeout_s` passed)."""
+        return dict(self._lane_changes)
 
     @property
     def ego_position(self) -> tuple[float, float]:
@@ -225,6 +235,7 @@ class DrivingEnv(gym.Env):
             lateral = lane.local_coordinates(ego.position)[1]
             done = abs(lateral) < 0.5
             if done or self._time - route.command_since > self.settings.lane_change_timeout_s:
+                self._lane_changes["completed" if done else "abandoned"] += 1
                 if not done:  # abandoned: follow whatever lane the car is in now
                     route.target_lane = ego.lane_index[2]
                 route.command = COMMAND_FOLLOW
@@ -241,6 +252,7 @@ class DrivingEnv(gym.Env):
         command, lane = choices[int(self._rng.integers(len(choices)))]
         route.command, route.source_lane, route.target_lane = command, current, lane
         route.command_since = self._time
+        self._lane_changes["commanded"] += 1
 
     def _lane_clear(self, lane_id: int) -> bool:
         ego = self._ego

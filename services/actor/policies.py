@@ -83,6 +83,16 @@ class CleanExpert:
         return hook
 
 
+class ExpertBrake(CleanExpert):
+    """Straight ahead, braking when the overseer's expert would (it needs the same privileged
+    features, handed over the same way, `watching`): the reference driver that shows what
+    braking alone is worth on a test bank (services/lab/evaluate.py)."""
+
+    def act(self, _policy_input: dict) -> np.ndarray:
+        brake = self.expert.brake(self.features) if self.features is not None else 0.0
+        return np.array([0.0, brake], dtype=np.float32)
+
+
 BRAKE = np.array([0.0, 1.0], dtype=np.float32)
 """What a learned policy does at a step its network could not decide: straight ahead, braking."""
 

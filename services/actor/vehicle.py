@@ -116,6 +116,11 @@ class Vehicle(ABC):
         `Features.x/y`), for the map view; none where the backend knows no map."""
         return []
 
+    def lane_changes(self) -> dict[str, int] | None:
+        """This episode's lane-change commands: given ("commanded"), "completed" and "abandoned"
+        (services/actor/highway.py's planner); None where the backend commands none."""
+        return None
+
     def __enter__(self) -> Vehicle:
         self.connect()
         return self
@@ -165,6 +170,9 @@ class GymVehicle(Vehicle):
 
     def road_lines(self) -> list[np.ndarray]:
         return self.env.road_lines()
+
+    def lane_changes(self) -> dict[str, int] | None:
+        return getattr(self.env, "lane_changes", None)
 
     @staticmethod
     def _observation(obs: dict, info: dict) -> Observation:

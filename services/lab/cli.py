@@ -1,16 +1,20 @@
 """`lfi experiment` (the paper's protocol in one process, services/lab/experiment.py; its
-options are `ExperimentSettings`', services/learner/settings.py) and `lfi rollout` (the
-data side without learning, services/lab/rollout.py): the commands that drive the actor,
-the overseer and the learner together in one process."""
+options are `ExperimentSettings`', services/learner/settings.py), `lfi rollout` (the
+data side without learning, services/lab/rollout.py) and `lfi evaluate` (a policy version
+or a reference driver on the fixed test bank, services/lab/evaluate.py): the commands that
+drive the actor, the overseer and the learner together in one process."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from common.options import settings_command
+from services.lab.evaluate import Driver, EvaluateSettings
 from services.lab.rollout import RolloutSweep, rollout
 from services.learner.settings import ExperimentSettings, resolves
 
@@ -97,3 +101,44 @@ def format_rollout_table(rows: list[dict], scenario: str, policy: str) -> str:
         ]
         lines.append(" | ".join(v.rjust(len(c)) for v, c in zip(values, cols)))
     return head + "\n".join(lines)
+
+
+@settings_command(EvaluateSettings, config=False)
+def evaluate_command(
+    settings: EvaluateSettings,
+    target: Annotated[
+        Path | None, typer.Argument(help="A run's folder (its latest checkpoint, or --version's) or one checkpoint file; optional with --driver.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of the table.")] = False,
+):
+    """Score a policy version (or a reference driver) on the fixed, seeded test bank under the run's overseer and world."""
+    from common.logs import setup_logging
+    from services.lab.evaluate import bank_key, describe_episode, format_score, learned_policy, reference_policy, run_settings, score_bank
+    from services.lab.experiment import check_simulated
+    from services.learner.checkpoints import CheckpointError
+
+    setup_logging("evaluate")
+    bank = settings.bank
+    try:
+        if settings.driver is None:
+            if target is None:
+                raise ValueError("give a run's folder or a checkpoint, or --driver for a reference driver")
+            s, policy, checkpoint = learned_policy(target, settings.version)
+            name, held = f"version {policy.version} ({checkpoint})", True
+        else:
+            s = run_settings(target) if target is not None else ExperimentSettings().resolved()
+            policy, name = reference_policy(settings.driver, s.overseer), f"the reference driver {settings.driver}"
+            held = settings.driver != Driver.expert or settings.hold_expert
+        check_simulated(s)
+    except (ValueError, FileNotFoundError, CheckpointError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from e
+    world = s.world.scenario if s.backend == "highway" else f"truck-sim {s.truck_scenario}"
+    typer.echo(f"{name} on {bank.episodes} bank episodes of {bank.episode_seconds:g} s ({world}, delay {s.overseer.delay.seconds:g} s)", err=True)
+    score = score_bank(s, bank, policy, held=held, on_episode=lambda e: typer.echo(describe_episode(e, bank.episodes), err=True))
+    if as_json:
+        who = {"driver": str(settings.driver)} if settings.driver is not None else {"version": policy.version, "checkpoint": str(checkpoint)}
+        out = {**who, "run": None if target is None else str(target), "steering_held": held, "bank": dataclasses.asdict(bank), "bank_key": bank_key(s, bank)}
+        typer.echo(json.dumps(out | score))
+    else:
+        typer.echo(format_score(score, f"{name}, {world}, steering {'held to the policy limit' if held else 'unheld'}"))

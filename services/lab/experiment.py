@@ -12,7 +12,10 @@ made it and the metrics of its drive. A checkpoint is saved after every training
 round, so `resume` continues a stopped run where it was. For `lfi report`, each drive
 also leaves ``steps/iter-<i>.npz`` (who drove each step, takeovers, failures, the live
 sub-goal distance) and each training round ``losses/v<version>.jsonl`` (its loss curve);
-see `services.lab.recording`.
+see `services.lab.recording`. Unless ``bank_episodes`` is 0, each version is then also
+scored on the fixed test bank (`services.lab.evaluate`): the line gains ``bank_*``
+fields beside its drive's, and the reference drivers' bank scores are kept once per
+world, overseer and bank in ``<runs-dir>/bank-references.json``.
 
 The vehicle is highway-env (``backend="highway"``) or the pybullet truck
 (``backend="truck-sim"``, the paper's four pedestrian scenarios).
@@ -34,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from pathlib import Path
 
 from common.metrics import RolloutMetrics
 from common.seeding import demonstration_seed, iteration_seed
@@ -44,6 +48,7 @@ from services.actor.backtracker import Backtracker
 from services.actor.noise import SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.steering_limit import policy_steering_limit
+from services.lab.evaluate import bank_fields, bank_key, describe_episode, reference_scores, score_bank
 from services.lab.recording import LossLog, StepLog
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner
@@ -69,6 +74,8 @@ def run_experiment(settings: ExperimentSettings, resume: bool = False) -> list[d
     run_dir.mkdir(parents=True, exist_ok=True)
     dump(s, run_dir / CONFIG_NAME)
     lines = read_metrics(metrics_path)
+    if s.bank.episodes > 0 and len(lines) < s.iterations:
+        reference_scores(s, s.bank, Path(s.runs_dir))
     with SegmentStore(run_dir / "dataset") as store:
         learner = Learner(s.learner, store)
         if resume:
@@ -84,6 +91,8 @@ def run_experiment(settings: ExperimentSettings, resume: bool = False) -> list[d
                 train_round(s, learner, steps)
                 learner.save(run_dir / "checkpoints")
             line = run_iteration(s, learner, iteration)
+            if s.bank.episodes > 0:
+                line |= bank_score(s, learner, iteration)
             append_metrics(metrics_path, line)
             lines.append(line)
     return lines
@@ -168,6 +177,22 @@ def run_iteration(s: ExperimentSettings, learner: Learner, iteration: int) -> di
         frames_added,
     )
     return iteration_line(iteration, version, metrics, frames_added, kept.segments, learner, time.perf_counter() - start)
+
+
+def bank_score(s: ExperimentSettings, learner: Learner, iteration: int) -> dict:
+    """The ``bank_*`` fields of version `iteration`'s line: its score on the fixed test bank."""
+    start = time.perf_counter()
+    policy = LearnedPolicy(s.learner.model, learner.weights())
+    score = score_bank(s, s.bank, policy, on_episode=lambda e: log.info("iteration %d: %s", iteration, describe_episode(e, s.bank.episodes)))
+    p = score["pooled"]
+    log.info(
+        "iteration %d: on the test bank %.1f m without intervention, %.2f interventions per km, %d failures",
+        iteration,
+        p["distance_without_intervention"],
+        p["interventions_per_km"] or 0.0,
+        p["failures"],
+    )
+    return bank_fields(score, bank_key(s, s.bank)) | {"bank_s": time.perf_counter() - start}
 
 
 class Kept:

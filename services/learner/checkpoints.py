@@ -113,6 +113,14 @@ def load_latest(directory: str | os.PathLike) -> dict | None:
     return _load(path)
 
 
+def load_checkpoint(path: Path) -> dict:
+    """One checkpoint file (``learner-v<N>.pt`` or latest.pt), verified like `load_latest`'s; `CheckpointError` if it is not whole."""
+    problem = verify_checkpoint(path)
+    if problem is not None:
+        raise CheckpointError(f"{path}: {problem}")
+    return _load(path)
+
+
 def verify_checkpoint(path: Path) -> str | None:
     """What is wrong with one checkpoint file (None: its digest matches, or it has none and loads)."""
     digest_path = path.with_name(path.name + DIGEST_SUFFIX)

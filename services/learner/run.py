@@ -84,8 +84,12 @@ def append_metrics(path: Path, line: dict) -> None:
 
 
 def format_summary(lines: list[dict]) -> str:
-    """The per-iteration table printed at the end of a run."""
-    cols = ["iter", "version", "dist w/o int. m", "time w/o int. s", "takeovers", "frames added", "data set", "loss", "train s", "drive s"]
+    """The per-iteration table printed at the end of a run; with a test bank (the lines' ``bank_*``
+    fields), the version's distance without intervention and interventions per km on it beside its drive's."""
+    bank = any("bank_episodes" in line for line in lines)
+    cols = ["iter", "version", "dist w/o int. m", "time w/o int. s", "takeovers"]
+    cols += ["bank dist m", "bank /km"] if bank else []
+    cols += ["frames added", "data set", "loss", "train s", "drive s"]
     out = [" | ".join(cols)]
     for line in lines:
         loss = line["losses"].get("loss")
@@ -95,6 +99,14 @@ def format_summary(lines: list[dict]) -> str:
             f"{line['distance_without_intervention']:.1f}",
             f"{line['time_without_intervention']:.1f}",
             str(line["takeovers"]),
+        ]
+        if bank:
+            per_km = line.get("bank_interventions_per_km")
+            values += [
+                "-" if "bank_episodes" not in line else f"{line['bank_distance_without_intervention']:.1f}",
+                "-" if per_km is None else f"{per_km:.2f}",
+            ]
+        values += [
             str(line["frames_added"]),
             str(line["dataset_frames"]),
             "-" if loss is None else f"{loss:.4f}",

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from common import keys
 from common.backends import BackendName, TruckScenario, backend_kind
+from common.bank import TestBank
 from common.bus import BusSettings
 from common.collection import BacktrackSettings, CollectionMode, NoiseSettings
 from common.model_settings import ModelSettings
@@ -165,6 +166,11 @@ class ExperimentSettings:
     """Gradient steps per line of losses/v<version>.jsonl (the mean of the window; one process only)."""
     record_steps: bool = True
     """Write steps/iter-<i>.npz for each drive and compute the live sub-goal distance (one process only)."""
+    bank: TestBank = field(
+        default_factory=TestBank, metadata=only(renamed={"episodes": "bank-episodes", "episode_seconds": "bank-seconds"}) | panel("Test bank")
+    )
+    """The fixed test bank each version is also scored on after its drive (services/lab/evaluate.py; one process only):
+    its episodes (0: none) and their length; the reference drivers' scores are kept in <runs-dir>/bank-references.json."""
     world: WorldSettings = field(default_factory=WorldSettings, metadata=only("scenario", "traffic", "policy_hz") | panel("World"))
     """The highway-env world (its scenario, traffic and step rate as options, the rest in a config file)."""
     overseer: OverseerSettings = field(
@@ -252,7 +258,7 @@ class LearnerServiceSettings:
     """The learner process (`lfi learner`): the experiment's protocol plus how to run it on the bus."""
 
     experiment: ExperimentSettings = field(
-        default_factory=lambda: ExperimentSettings(run=BUS_RUN), metadata=without("loss_log_every", "record_steps", "world.policy_hz")
+        default_factory=lambda: ExperimentSettings(run=BUS_RUN), metadata=without("loss_log_every", "record_steps", "bank", "world.policy_hz")
     )
     """The protocol (run name default: the bus's `default`); what only one process uses, and the
     actors' step rate (their own), stay settings of the file."""

@@ -35,6 +35,12 @@ class _Watch:
     start_at: int | None = None
     safe_steps: int = 0
     danger_streak: int = 0
+    streak_cause: str | None = None
+    """The danger reason of the first step of the current danger streak."""
+    pending_cause: str | None = None
+    """The reason of the streak that scheduled the takeover still to come (`start_at`)."""
+    cause: str | None = None
+    """The reason of the latest takeover."""
 
 
 class Overseer:
@@ -63,11 +69,15 @@ class Overseer:
         w = self._watch(vehicle_id)
         if episode != w.episode or w.rng is None:
             w.episode, w.last_step, w.takeover, w.start_at, w.safe_steps, w.danger_streak = episode, -1, False, None, 0, 0
+            w.streak_cause = w.pending_cause = w.cause = None
             w.rng = np.random.default_rng([self.settings.seed, zlib.crc32(vehicle_id.encode()), episode])
         if f.step <= w.last_step:
             raise ValueError(f"{vehicle_id}: step {f.step} of episode {episode} judged after step {w.last_step}")
         w.last_step = f.step
-        danger = self._judge(f) is not None
+        why = self._judge(f)
+        danger = why is not None
+        if danger and w.danger_streak == 0:
+            w.streak_cause = why
         w.danger_streak = w.danger_streak + 1 if danger else 0
         # Safe enough to hand back: no danger, and no vehicle right alongside.
         safe = not danger and min(f.clear_left, f.clear_right) >= self.settings.handback_clearance_m
@@ -80,12 +90,20 @@ class Overseer:
             if w.danger_streak >= confirm and w.start_at is None:
                 first = f.step - confirm + 1
                 w.start_at = max(first + self.settings.delay.sample_steps(w.rng, self.dt), f.step)
+                w.pending_cause = w.streak_cause
             if w.start_at is not None and f.step >= w.start_at:
                 # The step the takeover starts on counts towards the hold if it is safe.
-                w.takeover, w.start_at, w.safe_steps = True, None, int(safe)
+                w.takeover, w.start_at, w.safe_steps, w.cause = True, None, int(safe), w.pending_cause
         takeover = w.takeover or demonstrate
         action = self.expert.act(f) if takeover else None
         return Verdict(episode=episode, step=f.step, takeover=takeover, danger=danger, action=action)
+
+    def takeover_cause(self, vehicle_id: str) -> str | None:
+        """Why the vehicle's latest takeover came: the danger reason of p_c (services/overseer/danger.py:
+        "departure", the steering's fault, or "collision", a gap the brake must keep or a vehicle
+        alongside) at the first step of the danger streak that scheduled it; None before any."""
+        w = self._watches.get(vehicle_id)
+        return None if w is None else w.cause
 
     def forget(self, vehicle_id: str) -> None:
         """Drop a vehicle that has gone (its state would otherwise linger)."""
