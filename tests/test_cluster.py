@@ -8,6 +8,7 @@ import pytest
 
 from cluster_helpers import Cluster
 from common import keys, latency
+from common.bank import TestBank
 from common.bus import open_session
 from common.codec import decode_metrics, decode_state
 from common.world import WorldSettings
@@ -80,6 +81,7 @@ def test_one_actor_on_the_bus_builds_the_same_data_set_as_one_process(tmp_path):
         seed=SEED,
         world=WorldSettings(scenario="racetrack"),
         learner=LearnerSettings(bc_steps=4, steps_per_iteration=3, batch_size=8, threads=1),
+        bank=TestBank(episodes=0),
     )
     expected_lines = run_experiment(solo)
     expected = segments(tmp_path / "solo" / "solo")

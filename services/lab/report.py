@@ -8,6 +8,10 @@ losses/), groups the cells by their axes other than the seed, and writes to
   cell and iteration, the k and delay sweeps where the grid has those axes, the
   sub-goal distance as an early warning), each number a mean over seeds with its 95 %
   Student-t interval (`services.lab.stats`);
+- the test bank, where the cells scored their versions on it (`services.lab.evaluate`):
+  paired differences with 95 % intervals, the last iteration − iteration 0 over seeds, and
+  combination A − B per seed and bank episode (distance) and per seed (interventions per
+  km), beside the reference drivers' scores on the same bank (``bank-references.json``);
 - ``table.csv``: every (group, iteration, quantity) with n, mean, interval and sd;
 - PNG figures (`services.lab.figures`): accuracy.png, data.png, losses.png, and k.png,
   delay.png, warning.png where they apply.
@@ -32,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from services.lab.evaluate import read_references
 from services.lab.names import DELAY, SEED, key, label
 from services.lab.recording import load_steps, read_losses
-from services.lab.stats import Interval, alarm_threshold, lead_times, mean_interval, mean_variance, roc_auc, warning_labels
+from services.lab.stats import Interval, alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, warning_labels
 from services.lab.sweep import CELL_FILE
 from services.learner.run import read_metrics
 
@@ -116,6 +121,27 @@ def frames_per_intervention(line: dict) -> float:
     return line["frames_added"] / line["takeovers"] if line["takeovers"] else math.nan
 
 
+def bank_distance(line: dict, measure: Measure) -> float:
+    """The version's distance without intervention pooled over the test bank (NaN for a line without one)."""
+    if "bank_episodes" not in line:
+        return math.nan
+    stretches = line["bank_takeovers"] + 1 + (line["bank_failures"] if measure is Measure.SAFE else 0)
+    return line["bank_autonomous_distance"] / stretches
+
+
+def bank_per_km(line: dict, _measure: Measure | None = None) -> float:
+    """Interventions per km pooled over the test bank: takeovers over the policy's kilometres (NaN without a bank or a metre)."""
+    if "bank_episodes" not in line or not line["bank_autonomous_distance"] > 0:
+        return math.nan
+    return line["bank_takeovers"] / (line["bank_autonomous_distance"] / 1000.0)
+
+
+def bank_episode_distances(line: dict, measure: Measure) -> list[float]:
+    """Per test episode, the distance without intervention (the measure's), in the bank's order."""
+    failed = line["bank_episode_failures"] if measure is Measure.SAFE else [0] * len(line["bank_episode_takeovers"])
+    return [d / (t + 1 + f) for d, t, f in zip(line["bank_episode_autonomous_distance"], line["bank_episode_takeovers"], failed)]
+
+
 QUANTITIES = {
     "distance_m": ("distance without intervention, m", distance),
     "time_s": ("time without intervention, s", time_without),
@@ -123,6 +149,8 @@ QUANTITIES = {
     "takeovers": ("takeovers", lambda line, _m: float(line["takeovers"])),
     "failures": ("failures past the overseer", lambda line, _m: float(failures(line))),
     "frames_per_intervention": ("frames per intervention", lambda line, _m: frames_per_intervention(line)),
+    "bank_distance_m": ("distance without intervention on the test bank, m", bank_distance),
+    "bank_per_km": ("interventions per km on the test bank", bank_per_km),
 }
 
 
@@ -139,6 +167,20 @@ class Report:
     """quantity -> group -> interval per iteration."""
     warning: dict[str, dict] = field(default_factory=dict)
     """group -> early-warning summary (sub-goal groups only)."""
+    bank: BankComparison | None = None
+    """The paired comparisons on the test bank; None where no cell scored a version on one."""
+
+
+@dataclass
+class BankComparison:
+    """Paired differences on the test bank (`bank_comparison`)."""
+
+    progress: dict[str, tuple[int, Interval, Interval]]
+    """group -> (last iteration L, L − 0 of the pooled bank distance, of interventions per km), paired over seeds."""
+    pairs: list[tuple[str, str, int, Interval, Interval]]
+    """(A, B, iteration, A − B of the distance per seed and bank episode, of interventions per km per seed)."""
+    references: dict[str, dict[str, dict]]
+    """bank key -> reference driver -> its score (`services.lab.evaluate.score_bank`), {} where none is kept."""
 
 
 def group_cells(cells: list[CellData]) -> dict[str, list[CellData]]:
@@ -158,11 +200,60 @@ def build_report(cells: list[CellData], measure: Measure = Measure.SAFE, sweep: 
     report = Report(sweep, measure, cells, group_cells(cells))
     for quantity, (_, fn) in QUANTITIES.items():
         report.series[quantity] = {g: per_iteration(members, fn, measure) for g, members in report.groups.items()}
+    report.bank = bank_comparison(report.groups, measure)
     for g, members in report.groups.items():
         summary = warning_summary(members)
         if summary is not None:
             report.warning[g] = summary
     return report
+
+
+def banked(cell: CellData) -> int:
+    """How many of the cell's first iterations were scored on the test bank."""
+    n = 0
+    while n < len(cell.lines) and "bank_episodes" in cell.lines[n]:
+        n += 1
+    return n
+
+
+def bank_comparison(groups: dict[str, list[CellData]], measure: Measure) -> BankComparison | None:
+    """Each group's last iteration − iteration 0 over its seeds, each pair of groups A − B (cells paired by
+    seed, at the last iteration both reached: per seed and bank episode for the distance), and the reference
+    drivers' scores kept in the sweep folder; None where no cell was scored on a bank."""
+    scored = {g: [c for c in members if banked(c)] for g, members in groups.items()}
+    scored = {g: members for g, members in scored.items() if members}
+    if not scored:
+        return None
+    progress = {}
+    for g, members in scored.items():
+        last = min(banked(c) for c in members) - 1
+        first, final = [c.lines[0] for c in members], [c.lines[last] for c in members]
+        progress[g] = (
+            last,
+            paired_interval([bank_distance(x, measure) for x in final], [bank_distance(x, measure) for x in first]),
+            paired_interval([bank_per_km(x) for x in final], [bank_per_km(x) for x in first]),
+        )
+    names = list(scored)
+    pairs = []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            seeds_b = {c.value(SEED): c for c in scored[b]}
+            matched = [(ca, seeds_b[ca.value(SEED)]) for ca in scored[a] if ca.value(SEED) in seeds_b]
+            if not matched:
+                continue
+            at = min(min(banked(ca), banked(cb)) for ca, cb in matched) - 1
+            matched = [(ca, cb) for ca, cb in matched if ca.lines[at]["bank_episodes"] == cb.lines[at]["bank_episodes"]]
+            la, lb = [ca.lines[at] for ca, _ in matched], [cb.lines[at] for _, cb in matched]
+            da = [d for line in la for d in bank_episode_distances(line, measure)]
+            db = [d for line in lb for d in bank_episode_distances(line, measure)]
+            pairs.append((a, b, at, paired_interval(da, db), paired_interval([bank_per_km(x) for x in la], [bank_per_km(x) for x in lb])))
+    references: dict[str, dict[str, dict]] = {}
+    for members in scored.values():
+        for c in members:
+            key = c.lines[0]["bank_key"]
+            if key not in references:
+                references[key] = read_references(c.run_dir.parent).get(key, {}).get("drivers", {})
+    return BankComparison(progress, pairs, references)
 
 
 def cell_steps(cell: CellData) -> list[dict[str, np.ndarray]]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import statistics
 
+from services.lab.evaluate import CAUSE_NAMES, Driver
 from services.lab.failure_context import failure_contexts
 from services.lab.report import (
     FALSE_ALARM_RATE,
@@ -29,6 +30,7 @@ def sections(report: Report, figures: list[str]) -> list[str]:
     out += accuracy(report)
     out += data_efficiency(report)
     out += failures_table(report)
+    out += bank_section(report)
     for axis, name, _, title in SWEPT_AXES:
         if has_axis(report, axis):
             out += axis_table(report, axis, name, title)
@@ -114,6 +116,78 @@ def failures_table(report: Report) -> list[str]:
     return out
 
 
+PAIRED = "mean [95 % paired t interval: mean ± t(0.975, n−1)·s/√n over the n differences]"
+
+
+def bank_section(report: Report) -> list[str]:
+    """The test bank: each group's scores per iteration, the paired differences, and the reference drivers beside them."""
+    bank = report.bank
+    if bank is None:
+        return ["## The test bank", "", "No cell scored its versions on the test bank (they ran with --bank-episodes 0).", ""]
+    out = [
+        "## The test bank",
+        "",
+        "Every version scored on the same seeded test episodes (services/lab/evaluate.py; never trained on), under its cell's overseer. "
+        f"Differences: {PAIRED}.",
+        "",
+        f"### {QUANTITIES['bank_distance_m'][0]} (pooled over the bank)",
+        "",
+    ]
+    out += iteration_table(report, "bank_distance_m")
+    out += [f"### {QUANTITIES['bank_per_km'][0]} (pooled: takeovers / the policy's km)", ""] + iteration_table(report, "bank_per_km", 2)
+    out += [
+        "### Last iteration − iteration 0, paired over seeds",
+        "",
+        "| group | last iteration | distance w/o int., m | interventions per km |",
+        "|---|---|---|---|",
+    ]
+    for g, (last, distance, per_km) in bank.progress.items():
+        out.append(f"| {g} | {last} | {fmt(distance)} (n={distance.n}) | {fmt(per_km, 2)} (n={per_km.n}) |")
+    out.append("")
+    if bank.pairs:
+        out += [
+            "### Combination A − B, paired by seed (distance: by seed and bank episode)",
+            "",
+            "| A − B | iteration | distance w/o int., m | interventions per km |",
+            "|---|---|---|---|",
+        ]
+        for a, b, at, distance, per_km in bank.pairs:
+            out.append(f"| {a} − {b} | {at} | {fmt(distance)} (n={distance.n}) | {fmt(per_km, 2)} (n={per_km.n}) |")
+        out.append("")
+    out += reference_rows(bank.references)
+    return out
+
+
+def reference_rows(references: dict[str, dict[str, dict]]) -> list[str]:
+    """The reference drivers on each bank the cells were scored on (pooled numbers)."""
+    steer, brake = CAUSE_NAMES["departure"], CAUSE_NAMES["collision"]
+    out = []
+    for key, drivers in references.items():
+        out += [
+            f"### The reference drivers on bank {key}",
+            "",
+            "| driver | distance w/o int., m | time w/o int., s | interventions per km | takeovers / min | failures "
+            f"| takeovers: {steer} | {brake} | lane changes done |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for driver in Driver:
+            score = drivers.get(driver.value)
+            if score is None:
+                out.append(
+                    f"| {driver} | not scored: `lfi experiment` keeps it in bank-references.json, `lfi evaluate --driver {driver}` prints it |" + " |" * 7
+                )
+                continue
+            p = score["pooled"]
+            causes, success = p["takeovers_by_cause"], p["lane_change_success"]
+            out.append(
+                f"| {driver} | {_f(p['distance_without_intervention'])} | {_f(p['time_without_intervention'])} | {_f(p['interventions_per_km'], 2)} | "
+                f"{_f(p['takeovers_per_min'], 2)} | {p['failures']} | {causes.get('departure', 0)} | {causes.get('collision', 0)} | "
+                f"{'–' if success is None else f'{100 * success:.0f} %'} |"
+            )
+        out.append("")
+    return out
+
+
 def axis_table(report: Report, axis: str, name: str, title: str) -> list[str]:
     out = [f"## {title}", ""]
     for quantity in ("distance_m", "time_s", "failures", "frames_added"):
@@ -149,7 +223,7 @@ def warning(report: Report) -> list[str]:
     return out + [""]
 
 
-def _f(x: float, digits: int = 1) -> str:
+def _f(x: float | None, digits: int = 1) -> str:
     return "–" if x is None or math.isnan(x) else f"{x:.{digits}f}"
 
 

@@ -4,6 +4,8 @@ intervention, and the sub-goal distance as an early warning of takeovers.
 - `mean_interval`: the mean over seeds and its 95 % Student-t interval,
   mean ± t_{0.975, n−1} · s / √n (s the sample standard deviation), with the t quantile
   from `T_975` for n − 1 ≤ 30 and its Cornish–Fisher expansion beyond.
+- `paired_interval`: the paired t, the same interval over the differences of paired
+  values (one version against another on the same seed, or on the same test episode).
 - `roc_auc`: the probability that a positive step scores above a negative one (ties
   count half), from ranks (the Mann–Whitney U statistic).
 - `warning_labels`, `lead_times`: which policy steps have a takeover starting within the
@@ -95,6 +97,18 @@ def mean_interval(values: Sequence[float]) -> Interval:
     sd = float(x.std(ddof=1))
     half = t_quantile_975(n - 1) * sd / math.sqrt(n)
     return Interval(n, mean, mean - half, mean + half, sd)
+
+
+def paired_interval(a: Sequence[float | None], b: Sequence[float | None]) -> Interval:
+    """The mean of the differences a_i − b_i and its 95 % Student-t interval (the paired t); a pair
+    with a value missing (None or NaN) is left out."""
+    if len(a) != len(b):
+        raise ValueError(f"paired values must come in pairs: {len(a)} against {len(b)}")
+    return mean_interval([x - y for x, y in zip(a, b) if _finite(x) and _finite(y)])  # type: ignore[operator]
+
+
+def _finite(x: float | None) -> bool:
+    return x is not None and math.isfinite(x)
 
 
 def mean_variance(values: Sequence[float]) -> tuple[int, float, float]:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from common.bank import TestBank
 from common.driving import DRIVER_EXPERT
 from common.oversight import overseer_profile
 from common.settings import build
@@ -21,7 +22,7 @@ TIMING = {"drive_s", "train_s", "samples_per_s"}
 
 
 def settings(tmp_path, name, iterations=2, **kw):
-    kw = {"world": WorldSettings(scenario="racetrack"), **kw}
+    kw = {"world": WorldSettings(scenario="racetrack"), "bank": TestBank(episodes=0), **kw}
     return ExperimentSettings(
         run=name,
         runs_dir=str(tmp_path),
@@ -121,7 +122,7 @@ def test_resume_continues_where_the_run_stopped(tmp_path):
 
 def test_a_run_reruns_exactly_from_the_config_it_wrote(tmp_path):
     tiny = ["--scenario", "racetrack", "--iterations", "2", "--minutes-per-iteration", "0.2", "--bc-minutes", "0.2",
-            "--bc-steps", "4", "--train-steps", "3", "--batch-size", "8", "--threads", "1", "--k", "3", "--seed", "5"]  # fmt: skip
+            "--bc-steps", "4", "--train-steps", "3", "--batch-size", "8", "--threads", "1", "--k", "3", "--seed", "5", "--bank-episodes", "0"]  # fmt: skip
     runner = CliRunner()
     first = runner.invoke(app, ["experiment", "--runs-dir", str(tmp_path), "--run", "first", *tiny])
     assert first.exit_code == 0, first.output

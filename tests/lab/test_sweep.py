@@ -30,6 +30,7 @@ TINY = [
     "k=3",
     "loss_log_every=2",
     "scenario=racetrack",
+    "bank-episodes=0",
 ]
 
 

@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
+from common.bank import TestBank
 from common.driving import COMMAND_NAMES, DRIVER_EXPERT
 from common.world import WorldSettings
 from factories import make_segment, record_offsets
@@ -44,6 +45,7 @@ def run_dir(tmp_path_factory):
             seed=5,
             world=WorldSettings(scenario="racetrack"),
             learner=LearnerSettings(bc_steps=4, steps_per_iteration=3, batch_size=8, threads=1),
+            bank=TestBank(episodes=0),
         )
     )
     return root / "tiny"
