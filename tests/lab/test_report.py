@@ -9,8 +9,10 @@ import pytest
 
 from common.driving import DRIVER_EXPERT as E
 from common.driving import DRIVER_POLICY as P
-from services.lab.report import Measure, build_report, load_sweep, write_report
-from services.lab.stats import alarm_threshold, lead_times, mean_interval, mean_variance, roc_auc, t_quantile_975, warning_labels
+from common.metrics import RolloutMetrics
+from services.lab.evaluate import episode_numbers, pooled
+from services.lab.report import Measure, build_report, fmt, load_sweep, markdown, write_report
+from services.lab.stats import alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, t_quantile_975, warning_labels
 
 
 def test_t_quantiles_from_the_table_and_beyond_it():
@@ -230,3 +232,54 @@ def test_the_action_fit_of_known_predictions():
     blind = fit_terms(label, torch.zeros(4), torch.full((4,), math.log(0.25 / 0.75)))
     assert blind["steer_r2"] == pytest.approx(0.0, abs=1e-6) and blind["steer_mse"] == pytest.approx(0.04)
     assert blind["brake_bce"] == pytest.approx(blind["brake_base_bce"], abs=1e-6)
+
+
+def test_paired_intervals_on_hand_made_pairs():
+    iv = paired_interval([12.0, 15.0, 20.0], [10.0, 12.0, 14.0])  # differences 2, 3, 6: mean 11/3
+    diffs = [2.0, 3.0, 6.0]
+    sd = math.sqrt(sum((d - 11 / 3) ** 2 for d in diffs) / 2)
+    assert (iv.n, iv.mean) == (3, pytest.approx(11 / 3)) and iv.sd == pytest.approx(sd)
+    assert iv.high - iv.mean == pytest.approx(4.3027 * sd / math.sqrt(3))
+    assert paired_interval([1.0, None, 3.0], [0.0, 5.0, math.nan]).n == 1  # a pair missing a value is left out
+    with pytest.raises(ValueError):
+        paired_interval([1.0], [1.0, 2.0])
+
+
+def _banked(line, distances, takeovers, key="bank1"):
+    """A line with a two-episode bank score: the policy's metres and the takeovers per episode, no failure."""
+    return line | {
+        "bank_key": key, "bank_episodes": len(distances), "bank_autonomous_distance": sum(distances), "bank_takeovers": sum(takeovers),
+        "bank_failures": 0, "bank_episode_autonomous_distance": distances, "bank_episode_takeovers": takeovers,
+        "bank_episode_failures": [0] * len(distances), "bank_episode_distance_without_intervention": [d / (t + 1) for d, t in zip(distances, takeovers)],
+    }  # fmt: skip
+
+
+def test_the_test_bank_section_pairs_versions_and_combinations_beside_the_reference_drivers(tmp_path):
+    d = tmp_path / "bank"
+    a = {"s0": ([100.0, 200.0], [1, 1], [300.0, 300.0], [0, 1]), "s1": ([100.0, 100.0], [0, 1], [200.0, 200.0], [1, 1])}
+    for seed, (d0, t0, d1, t1) in a.items():
+        lines = [_banked(_line(0, 10.0), d0, t0), _banked(_line(1, 10.0), d1, t1)]
+        _cell(d, f"subgoal-lbb-{seed}", {"policy": "subgoal", "seed": seed[1]}, lines)
+    for seed, d1 in {"s0": [100.0, 100.0], "s1": [150.0, 50.0]}.items():
+        _cell(d, f"branched-lbb-{seed}", {"policy": "branched", "seed": seed[1]}, [_banked(_line(0, 10.0), d1, [0, 0]), _banked(_line(1, 10.0), d1, [0, 0])])
+    constant = pooled([episode_numbers(1, RolloutMetrics(autonomous_distance=900.0, autonomous_time=60.0, takeovers=2), "time_limit", {"collision": 2}, None)])
+    (d / "bank-references.json").write_text(json.dumps({"bank1": {"drivers": {"constant": {"pooled": constant}}}}))
+    report = build_report(load_sweep(d), Measure.PAPER, "bank")
+    bank = report.bank
+    # iteration 1 − iteration 0 per seed, pooled over the bank: s0 600/2 − 300/3 = 200, s1 400/3 − 200/2 = 100/3
+    last, distance, per_km = bank.progress["subgoal"]
+    assert last == 1 and distance.n == 2 and distance.mean == pytest.approx((200 + 100 / 3) / 2)
+    assert distance.sd == pytest.approx((200 - 100 / 3) / math.sqrt(2))
+    assert per_km.mean == pytest.approx(((1 / 0.6 - 2 / 0.3) + (2 / 0.4 - 1 / 0.2)) / 2)
+    # branched − subgoal (the groups in name order) at iteration 1, per seed and episode: (100 − 300, 100 − 150, 150 − 100, 50 − 100)
+    ((ga, gb, at, by_episode, by_seed),) = bank.pairs
+    expected = mean_interval([-200.0, -50.0, 50.0, -50.0])
+    assert (ga, gb, at) == ("branched", "subgoal", 1)
+    assert by_episode.n == 4 and by_episode.mean == pytest.approx(expected.mean) and by_episode.sd == pytest.approx(expected.sd)
+    assert by_episode.high - by_episode.mean == pytest.approx(3.1824 * expected.sd / 2)
+    assert by_seed.n == 2 and by_seed.mean == pytest.approx(-(1 / 0.6 + 2 / 0.4) / 2)
+    md = markdown(report, [])
+    assert "## The test bank" in md and "### The reference drivers on bank bank1" in md
+    assert "| constant | 300.0 | 20.0 | 2.22 | 2.00 | 0 | 0 | 2 | – |" in md  # 900 m / 3 stretches, 2 per 0.9 km, 2 per minute
+    assert "| expert-brake | not scored" in md and "| expert | not scored" in md
+    assert f"| subgoal | 1 | {fmt(distance)} (n=2) |" in md and f"| branched − subgoal | 1 | {fmt(by_episode)} (n=4) |" in md
