@@ -126,8 +126,9 @@ def test_a_runs_lines_carry_its_versions_bank_scores_and_lfi_evaluate_repeats_th
     # a reference driver on the run's world, the table; a version that is not kept is refused
     table = invoke(["evaluate", str(tmp_path / "a"), "--driver", "expert-brake", "--episodes", "2", "--episode-seconds", "8"])
     assert table.exit_code == 0 and "dist w/o int. m" in table.stdout and "all |" in table.stdout
-    expert = kept[line["bank_key"]]["drivers"]["constant"]["pooled"]
-    assert math.isfinite(expert["distance_without_intervention"])
+    # straight on the empty racetrack: every takeover of the constant is the steering's
+    constant = kept[line["bank_key"]]["drivers"]["constant"]["pooled"]
+    assert constant["takeovers_by_cause"]["departure"] == constant["takeovers"] > 0 and math.isfinite(constant["distance_without_intervention"])
     assert invoke(["evaluate", str(tmp_path / "a"), "--version", "7"]).exit_code == 2
     assert invoke(["evaluate"]).exit_code == 2
 

@@ -97,6 +97,25 @@ def test_highway_planner_issues_both_lane_changes_and_the_corridor_covers_them()
     assert all(n > 0 for n in seen.values()), seen
 
 
+def test_the_planner_counts_the_lane_changes_completed_and_abandoned():
+    # commands every 2-3 s, abandoned after 3 s: the expert completes them, a car held straight abandons them
+    world = WorldSettings(scenario="highway", seed=3, traffic=0, lane_change_every_s=(2.0, 3.0), lane_change_timeout_s=3.0)
+    env = DrivingEnv(world)
+    counts = {}
+    for driver in ("expert", "straight"):
+        _, info = env.reset(seed=3)
+        assert env.lane_changes == {"commanded": 0, "completed": 0, "abandoned": 0}
+        for _ in range(100):  # 20 s
+            action = Expert().act(info["features"]) if driver == "expert" else np.zeros(2)
+            _, _, terminated, truncated, info = env.step(action)
+            assert not (terminated or truncated)
+        counts[driver] = env.lane_changes
+    env.close()
+    expert, straight = counts["expert"], counts["straight"]
+    assert expert["completed"] >= 3 and expert["abandoned"] == 0 and expert["commanded"] - expert["completed"] <= 1
+    assert straight["commanded"] >= 3 and straight["completed"] == 0 and straight["commanded"] - straight["abandoned"] <= 1
+
+
 def test_unknown_scenario_and_dummy_video_driver_are_clear_errors(monkeypatch):
     with pytest.raises(ValueError, match="unknown scenario"):
         WorldSettings(scenario="moon").resolved()
