@@ -209,9 +209,9 @@ def build_report(cells: list[CellData], measure: Measure = Measure.SAFE, sweep: 
 
 
 def banked(cell: CellData) -> int:
-    """How many of the cell's first iterations were scored on the test bank."""
-    n = 0
-    while n < len(cell.lines) and "bank_episodes" in cell.lines[n]:
+    """How many of the cell's first iterations were scored on the test bank iteration 0 was scored on."""
+    n, key = 0, cell.lines[0].get("bank_key")
+    while n < len(cell.lines) and key is not None and cell.lines[n].get("bank_key") == key:
         n += 1
     return n
 

@@ -154,11 +154,13 @@ def cell_settings(sweep: str, runs_dir: str, cell: Cell, threads: int) -> Experi
 
 
 def identity(settings: ExperimentSettings) -> dict:
-    """What makes a cell this cell: its resolved settings, less the thread count, the checkpoints kept, where it is and
-    how many iterations it runs (a finished cell given more iterations continues, as a resumed run does)."""
+    """What makes a cell this cell: its resolved settings, less the thread count, the checkpoints kept, where it is,
+    how many iterations it runs (a finished cell given more iterations continues, as a resumed run does) and the test
+    bank its versions are scored on (it changes no training: a cell begun before the bank, or with another, resumes)."""
     d = json.loads(json.dumps(to_tree(settings.resolved())))  # as cell.json holds it (tuples as lists)
     d["learner"].pop("threads")
     d["learner"].pop("checkpoints_kept", None)  # what is kept on disk, not what is computed
+    d.pop("bank", None)
     d.pop("iterations")
     for name in ("run", "runs_dir"):
         d.pop(name)

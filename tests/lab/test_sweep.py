@@ -132,6 +132,8 @@ def test_a_cell_that_exists_with_other_settings_is_refused(tmp_path):
     with pytest.raises(SettingsError, match=r"learner.lr: 0.0003 -> 0.001"):
         prepare_cell(cell_settings("sw", str(tmp_path), other, threads=1), other)
     assert prepare_cell(cell_settings("sw", str(tmp_path), cell, threads=2), cell) == "new"  # threads are not identity
+    banked = Cell("subgoal-s0", (("seed", "0"), ("bank-episodes", "2")))
+    assert prepare_cell(cell_settings("sw", str(tmp_path), banked, threads=1), banked) == "new"  # nor is the test bank: it trains nothing
 
 
 def _sweep(tmp_path, name, seeds):
