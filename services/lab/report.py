@@ -136,6 +136,21 @@ def bank_per_km(line: dict, _measure: Measure | None = None) -> float:
     return line["bank_takeovers"] / (line["bank_autonomous_distance"] / 1000.0)
 
 
+def bank_value(name: str):
+    """A quantity of a line's bank score by its ``bank_`` name (NaN for a line without one, or without the value)."""
+
+    def value(line: dict, _measure: Measure) -> float:
+        x = line.get(f"bank_{name}")
+        return math.nan if x is None else float(x)
+
+    return value
+
+
+def bank_cause(cause: str):
+    """The takeovers on the bank that p_c's `cause` started (NaN for a line without a bank)."""
+    return lambda line, _m: float(line["bank_takeovers_by_cause"].get(cause, 0)) if "bank_episodes" in line else math.nan
+
+
 def bank_episode_distances(line: dict, measure: Measure) -> list[float]:
     """Per test episode, the distance without intervention (the measure's), in the bank's order."""
     failed = line["bank_episode_failures"] if measure is Measure.SAFE else [0] * len(line["bank_episode_takeovers"])
@@ -151,6 +166,10 @@ QUANTITIES = {
     "frames_per_intervention": ("frames per intervention", lambda line, _m: frames_per_intervention(line)),
     "bank_distance_m": ("distance without intervention on the test bank, m", bank_distance),
     "bank_per_km": ("interventions per km on the test bank", bank_per_km),
+    "bank_steer_takeovers": ("takeovers on the test bank for the steering (p_c's departure)", bank_cause("departure")),
+    "bank_brake_takeovers": ("takeovers on the test bank for a gap (p_c's collision)", bank_cause("collision")),
+    "bank_lane_changes": ("lane-change commands completed on the test bank, fraction of those decided", bank_value("lane_change_success")),
+    "bank_failures": ("failures past the overseer on the test bank", bank_value("failures")),
 }
 
 

@@ -135,6 +135,8 @@ def bank_section(report: Report) -> list[str]:
     ]
     out += iteration_table(report, "bank_distance_m")
     out += [f"### {QUANTITIES['bank_per_km'][0]} (pooled: takeovers / the policy's km)", ""] + iteration_table(report, "bank_per_km", 2)
+    for quantity, digits in (("bank_lane_changes", 2), ("bank_steer_takeovers", 1), ("bank_brake_takeovers", 1), ("bank_failures", 1)):
+        out += [f"### {QUANTITIES[quantity][0]}", ""] + iteration_table(report, quantity, digits)
     out += [
         "### Last iteration − iteration 0, paired over seeds",
         "",

@@ -249,7 +249,8 @@ def _banked(line, distances, takeovers, key="bank1"):
     """A line with a two-episode bank score: the policy's metres and the takeovers per episode, no failure."""
     return line | {
         "bank_key": key, "bank_episodes": len(distances), "bank_autonomous_distance": sum(distances), "bank_takeovers": sum(takeovers),
-        "bank_failures": 0, "bank_episode_autonomous_distance": distances, "bank_episode_takeovers": takeovers,
+        "bank_failures": 0, "bank_takeovers_by_cause": {"departure": 0, "collision": sum(takeovers)}, "bank_lane_change_success": 0.5,
+        "bank_episode_autonomous_distance": distances, "bank_episode_takeovers": takeovers,
         "bank_episode_failures": [0] * len(distances), "bank_episode_distance_without_intervention": [d / (t + 1) for d, t in zip(distances, takeovers)],
     }  # fmt: skip
 
@@ -282,4 +283,6 @@ def test_the_test_bank_section_pairs_versions_and_combinations_beside_the_refere
     assert "## The test bank" in md and "### The reference drivers on bank bank1" in md
     assert "| constant | 300.0 | 20.0 | 2.22 | 2.00 | 0 | 0 | 2 | – |" in md  # 900 m / 3 stretches, 2 per 0.9 km, 2 per minute
     assert "| expert-brake | not scored" in md and "| expert | not scored" in md
+    assert "| subgoal | 0.50 [0.50, 0.50] | 0.50 [0.50, 0.50] |" in md  # lane changes completed
+    assert "| subgoal | 1.5 [-4.9, 7.9] | 1.5 [-4.9, 7.9] |" in md  # brake-caused takeovers: 2 and 1 at iteration 0, 1 and 2 at 1
     assert f"| subgoal | 1 | {fmt(distance)} (n=2) |" in md and f"| branched − subgoal | 1 | {fmt(by_episode)} (n=4) |" in md
