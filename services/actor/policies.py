@@ -88,9 +88,10 @@ class ExpertBrake(CleanExpert):
     features, handed over the same way, `watching`): the reference driver that shows what
     braking alone is worth on a test bank (services/lab/evaluate.py)."""
 
-    def act(self, _policy_input: dict) -> np.ndarray:
-        brake = self.expert.brake(self.features) if self.features is not None else 0.0
-        return np.array([0.0, brake], dtype=np.float32)
+    def act(self, policy_input: dict) -> np.ndarray:
+        action = super().act(policy_input)  # the expert's brake, however `CleanExpert` keeps its state
+        action[0] = 0.0
+        return action
 
 
 BRAKE = np.array([0.0, 1.0], dtype=np.float32)
