@@ -89,6 +89,17 @@ class CleanExpert:
         return hook
 
 
+class ExpertBrake(CleanExpert):
+    """Straight ahead, braking when the overseer's expert would (it needs the same privileged
+    features, handed over the same way, `watching`): the reference driver that shows what
+    braking alone is worth on a test bank (services/lab/evaluate.py)."""
+
+    def act(self, policy_input: dict) -> np.ndarray:
+        action = super().act(policy_input)  # the expert's brake, however `CleanExpert` keeps its state
+        action[0] = 0.0
+        return action
+
+
 BRAKE = np.array([0.0, 1.0], dtype=np.float32)
 """What a learned policy does at a step its network could not decide: straight ahead, braking."""
 
