@@ -64,8 +64,9 @@ def test_the_reference_drivers_order_on_a_short_bank(scores):
             assert sum(e["takeovers_by_cause"].values()) == e["takeovers"], d
             assert e["interventions_per_km"] == pytest.approx(e["takeovers"] / (e["autonomous_distance"] / 1000))
         assert p[d]["failures"] == 0 and p[d]["sim_time"] == pytest.approx(40.0)
-    # straight on a straight highway: every takeover of the constant is the brake's; the expert's brake takes them away
-    assert p[Driver.constant]["takeovers_by_cause"]["collision"] == p[Driver.constant]["takeovers"] == 3
+    # straight on a straight highway: the constant's takeovers are the brake's but one (handed back in a lane change's
+    # heading, driving straight on leaves the lane); the expert's brake takes the brake's away
+    assert p[Driver.constant]["takeovers_by_cause"]["collision"] == p[Driver.constant]["takeovers"] - 1 == 3
     assert p[Driver.expert_brake]["takeovers_by_cause"]["collision"] < p[Driver.constant]["takeovers_by_cause"]["collision"]
     assert p[Driver.expert]["takeovers"] < p[Driver.constant]["takeovers"]
     assert p[Driver.expert]["distance_without_intervention"] > p[Driver.constant]["distance_without_intervention"]

@@ -98,14 +98,15 @@ def test_highway_planner_issues_both_lane_changes_and_the_corridor_covers_them()
 
 
 def test_the_planner_counts_the_lane_changes_completed_and_abandoned():
-    # commands every 2-3 s, abandoned after 3 s: the expert completes them, a car held straight abandons them
-    world = WorldSettings(scenario="highway", seed=3, traffic=0, lane_change_every_s=(2.0, 3.0), lane_change_timeout_s=3.0)
+    # commands every 2-3 s after the last, abandoned after 5 s: the expert completes them (in ~3.5 s), a car held
+    # straight abandons them
+    world = WorldSettings(scenario="highway", seed=3, traffic=0, lane_change_every_s=(2.0, 3.0), lane_change_timeout_s=5.0)
     env = DrivingEnv(world)
     counts = {}
     for driver in ("expert", "straight"):
         _, info = env.reset(seed=3)
         assert env.lane_changes == {"commanded": 0, "completed": 0, "abandoned": 0}
-        for _ in range(100):  # 20 s
+        for _ in range(150):  # 30 s
             action = Expert().act(info["features"]) if driver == "expert" else np.zeros(2)
             _, _, terminated, truncated, info = env.step(action)
             assert not (terminated or truncated)
