@@ -123,8 +123,13 @@ def settings_key(s: ExperimentSettings, minutes: float, first_seed: int) -> str:
     return hashlib.sha256(described.encode()).hexdigest()[:12]
 
 
-def fit(s: ExperimentSettings, minutes: float, held_out_minutes: float, steps: int, every: int, cache: Path) -> list[dict]:
-    """Behaviour cloning on `minutes` of demonstrations, scored on held-out ones every `every` steps (see the module docstring)."""
+def fit(
+    s: ExperimentSettings, minutes: float, held_out_minutes: float, steps: int, every: int, cache: Path, bank_episodes: int = 0, references: bool = True
+) -> list[dict]:
+    """Behaviour cloning on `minutes` of demonstrations, scored on held-out ones every `every` steps (see the module
+    docstring). The policy is then saved as version 0 of the run `s.run_dir` (`lfi evaluate` drives it) and, with
+    `bank_episodes`, driven on that many episodes of the test bank (L2), its numbers in the last line."""
+    from common.settings import CONFIG_NAME, dump
     from services.learner.learner import Learner
 
     train_seed = s.seed
@@ -143,7 +148,27 @@ def fit(s: ExperimentSettings, minutes: float, held_out_minutes: float, steps: i
             line |= fit_terms(arrays["command"], arrays["label"], *predict(learner.model, arrays))
             lines.append(line)
             print(describe(line), flush=True)
+        learner.publish()
+        s.run_dir.mkdir(parents=True, exist_ok=True)
+        dump(s, s.run_dir / CONFIG_NAME)
+        learner.save(s.run_dir / "checkpoints")
+        if bank_episodes:
+            lines[-1]["bank"] = closed_loop(s, learner, bank_episodes, references)
     return lines
+
+
+def closed_loop(s: ExperimentSettings, learner, episodes: int, references: bool = True) -> dict:
+    """L2: the cloned policy on the test bank's first `episodes`, printed beside the reference drivers (unless not `references`)."""
+    from common.bank import TestBank
+    from services.actor.policies import LearnedPolicy
+    from services.lab.evaluate import format_score, reference_scores, score_bank
+
+    bank = dataclasses.replace(TestBank(), episodes=episodes)
+    score = score_bank(s, bank, LearnedPolicy(s.learner.model, learner.weights()))
+    print(format_score(score, "behaviour cloning"), flush=True)
+    for name, reference in reference_scores(s, bank, Path(s.runs_dir)).items() if references else ():
+        print(format_score(reference, name), flush=True)
+    return score
 
 
 def describe(line: dict) -> str:
@@ -151,6 +176,20 @@ def describe(line: dict) -> str:
         f"{line['steps']:5d} steps  loss {line['loss']:.4f}  brake bal.acc {line['brake_balanced_accuracy']:.3f} (rate {line['brake_rate']:.2f})"
         f"  steer R² all {line['steer_r2']:.3f} follow {line['steer_r2_follow']:.3f} change {line['steer_r2_change']:.3f}  {line['train_s']:.0f} s"
     )
+
+
+def with_setting(settings, path: list[str], value: str):
+    """A copy of the settings dataclass with the field at the dotted `path` set to `value`, read as that field's
+    current type (a float for an unset number); ValueError for a path that names no field."""
+    name, rest = path[0], path[1:]
+    if name not in {f.name for f in dataclasses.fields(settings)}:
+        raise ValueError(f"{type(settings).__name__} has no setting {name!r}")
+    current = getattr(settings, name)
+    if rest:
+        return dataclasses.replace(settings, **{name: with_setting(current, rest, value)})
+    kind = float if current is None else type(current)
+    parsed = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return dataclasses.replace(settings, **{name: parsed})
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -162,16 +201,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--every", type=int, default=500, help="score on the held-out frames every this many steps")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", help="a learner setting, e.g. steer_weight=1 or augment_pad=4")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="an experiment setting by its dotted path, e.g. learner.steer_weight=1",
+    )
+    parser.add_argument("--no-references", action="store_true", help="do not score (or print) the reference drivers on the bank")
     parser.add_argument("--cache", type=Path, default=Path("runs/ladder"), help="where demonstrations are kept")
+    parser.add_argument("--bank", type=int, default=0, metavar="EPISODES", help="then drive the policy on this many test-bank episodes (L2)")
+    parser.add_argument("--run", default="ladder-bc", help="the run folder (under --cache) the policy is saved in, for lfi evaluate")
     parser.add_argument("--out", type=Path, help="write the lines as JSON here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    s = ExperimentSettings(policy=PolicyKind(args.policy), seed=args.seed).resolved()
-    changes = dict(item.split("=", 1) for item in args.set)
-    learner = dataclasses.replace(s.learner, threads=args.threads, **{k: type(getattr(s.learner, k))(v) for k, v in changes.items()})
-    s = dataclasses.replace(s, learner=learner)
-    lines = fit(s, args.minutes, args.held_out_minutes, args.steps, args.every, args.cache)
+    s = ExperimentSettings(policy=PolicyKind(args.policy), seed=args.seed, run=args.run, runs_dir=str(args.cache))
+    s = dataclasses.replace(s, learner=dataclasses.replace(s.learner, threads=args.threads))
+    for item in args.set:
+        path, _, value = item.partition("=")
+        s = with_setting(s, path.split("."), value)
+    lines = fit(s.resolved(), args.minutes, args.held_out_minutes, args.steps, args.every, args.cache, args.bank, not args.no_references)
     if args.out:
         args.out.write_text(json.dumps(lines, indent=1))
 
