@@ -395,3 +395,39 @@ def describe_episode(e: dict, total: int) -> str:
         f"{e['takeovers']} takeovers (steer {causes.get('departure', 0)}, brake {causes.get('collision', 0)}), "
         f"{e['failures']} failures, ended by {e['end_reason'] or 'the bank'}"
     )
+
+
+# -- a run's versions, after it ended ----------------------------------------------------------
+
+
+def score_versions(run_dir: Path, bank: TestBank, lines: list[dict], say: Callable[[str], None] = log.info) -> list[dict]:
+    """`lines` (a run's metrics) each with the ``bank_*`` fields of its policy version on `bank`, driven from the
+    run's checkpoints (a line whose version's checkpoint is no longer kept stays as it is)."""
+    from services.learner.checkpoints import CheckpointError
+
+    scored = []
+    for line in lines:
+        version = int(line["policy_version"])
+        try:
+            s, policy, _ = learned_policy(run_dir, version)
+        except (FileNotFoundError, CheckpointError) as e:
+            say(f"version {version}: not scored on the test bank ({e})")
+            scored.append(line)
+            continue
+        score = score_bank(s, bank, policy)
+        say(f"version {version}: {score['pooled']['distance_without_intervention']:.1f} m without intervention on the test bank")
+        scored.append(line | bank_fields(score, bank_key(s, bank)))
+    return scored
+
+
+def format_references(references: dict[str, dict]) -> str:
+    """One line per reference driver: its pooled distance without intervention, interventions per km and lane changes on the bank."""
+    out = []
+    for name, score in references.items():
+        p = score["pooled"]
+        success = p.get("lane_change_success")
+        changes = "-" if success is None else f"{100 * success:.0f} %"
+        out.append(
+            f"reference {name:>12}: {p['distance_without_intervention']:8.1f} m w/o int. | {_f(p['interventions_per_km'], 2):>6} /km | lane changes {changes}"
+        )
+    return "\n".join(out)

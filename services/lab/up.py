@@ -34,6 +34,7 @@ options, from the same values::
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 import signal
 import socket
@@ -52,9 +53,10 @@ from common import keys
 from common.acl import LEARNER as LEARNER_USER
 from common.acl import MONITOR, OVERSEER
 from common.backends import BackendName, SimulatorName
+from common.bank import TestBank
 from common.bus import BusSettings
 from common.credentials import SECRETS_NAME, Secrets
-from common.settings import CONFIG_NAME, dump, flag, without
+from common.settings import CONFIG_NAME, dump, flag, only, without
 from services.learner.settings import ExperimentSettings, LearnerServiceSettings, refuse_on_the_bus
 
 if TYPE_CHECKING:
@@ -105,6 +107,12 @@ class UpSettings:
     """A service that crashes is restarted (the learner with --resume), at most this many times within --restart-window; 0: a crash ends the run."""
     restart_window_s: float = field(default=300.0, metadata=flag("restart-window"))
     """The window of --restarts, s: one more crash within it is a crash loop and ends the run."""
+    bank: TestBank = field(
+        default_factory=lambda: TestBank(episodes=2, episode_seconds=60.0),
+        metadata=only(renamed={"episodes": "bank-episodes", "episode_seconds": "bank-seconds"}),
+    )
+    """After the run, each version and the reference drivers on the fixed test bank (a small one: `lfi evaluate` has
+    the full bank), its numbers in the table: its episodes (0: none) and their length; the learner keeps every version's checkpoint for it."""
 
     def __post_init__(self):
         if self.actors < 1:
@@ -199,8 +207,14 @@ def actor_seed(s: UpSettings, i: int, ident: str) -> int:
 
 
 def learner_settings(s: UpSettings) -> LearnerServiceSettings:
-    """What the learner of a resolved `UpSettings` runs: its settings, waiting for our actors, on our router."""
-    return dataclasses.replace(s.learner, min_actors=s.actors, bus=BusSettings(connect=[s.endpoint], credentials=s.credentials(LEARNER_USER)))
+    """What the learner of a resolved `UpSettings` runs: its settings, waiting for our actors, on our router; with a test
+    bank, keeping every version's checkpoint (the bank scores them after the run)."""
+    learner = s.learner
+    if s.bank.episodes > 0:
+        e = learner.experiment
+        kept = max(e.learner.checkpoints_kept, e.iterations + 1)
+        learner = dataclasses.replace(learner, experiment=dataclasses.replace(e, learner=dataclasses.replace(e.learner, checkpoints_kept=kept)))
+    return dataclasses.replace(learner, min_actors=s.actors, bus=BusSettings(connect=[s.endpoint], credentials=s.credentials(LEARNER_USER)))
 
 
 def config_path(s: UpSettings) -> Path:
@@ -324,6 +338,19 @@ def up_command(settings: UpSettings) -> None:
     raise typer.Exit(code)
 
 
+def bank_scores(s: UpSettings, lines: list[dict]) -> tuple[list[dict], dict[str, dict]]:
+    """The run's versions and the reference drivers on the test bank (`--bank-episodes`), after the run; the
+    versions' scores are also written beside metrics.jsonl (bank.jsonl)."""
+    from services.lab.evaluate import reference_scores, run_settings, score_versions
+
+    bank = s.bank
+    say(f"scoring {len(lines)} versions and the reference drivers on the test bank ({bank.episodes} episodes of {bank.episode_seconds:g} s)")
+    scored = score_versions(s.run_dir, bank, lines, say=say)
+    references = reference_scores(run_settings(s.run_dir), bank, Path(s.experiment.runs_dir), say=say)
+    (s.run_dir / "bank.jsonl").write_text("".join(json.dumps(line) + "\n" for line in scored))
+    return scored, references
+
+
 def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
     """Start the plan, wait for it on the bus, show its progress until the run is over."""
     from common.bus import ZenohOptions
@@ -413,12 +440,19 @@ def watch(c: Cluster, s: UpSettings, feed: ProgressFeed, view: PlainView | RichV
 
 
 def print_results(s: UpSettings, progress: RunProgress) -> None:
-    """The per-iteration table: from metrics.jsonl here, or as the other host's learner published it."""
+    """The per-iteration table: from metrics.jsonl here (each version scored on the test bank, the reference drivers
+    under it), or as the other host's learner published it."""
+    from services.lab.evaluate import format_references
     from services.learner.run import format_summary, read_metrics
 
     if s.connect is None:
         path = s.run_dir / "metrics.jsonl"
-        print(format_summary(read_metrics(path)), flush=True)
+        lines, references = read_metrics(path), None
+        if s.bank.episodes > 0 and lines:
+            lines, references = bank_scores(s, lines)
+        print(format_summary(lines), flush=True)
+        if references:
+            print(format_references(references), flush=True)
         print(f"results: {path}", file=sys.stderr, flush=True)
     elif progress.lines:
         print(format_summary([progress.lines[i] for i in sorted(progress.lines)]), flush=True)
