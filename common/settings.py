@@ -83,6 +83,13 @@ def without(*paths: str) -> dict[str, Any]:
     return {"without": paths}
 
 
+RUN, WORLD, LEARNING, BUS, ADVANCED = "Run", "World", "Learning", "Bus", "Advanced"
+"""The `--help` panels a command's options are grouped in (`panel(...)`)."""
+
+PANELS = (RUN, WORLD, LEARNING, BUS)
+"""The panels `--help` lists first, in this order; any other follows, and ADVANCED, briefly, last (`common/help.py`)."""
+
+
 def panel(title: str) -> dict[str, str]:
     """Field metadata: `--help` lists this setting's option, or those of the tree below it, under `title`."""
     return {"panel": title}

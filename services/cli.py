@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from common.help import HelpCommand
 from common.options import settings_command
 from services.actor.cli import actor_command, estop_command
 from services.lab.bench import bench_command
@@ -26,22 +27,22 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
-app.command("rollout")(rollout_command)
-app.command("experiment")(experiment_command)
-app.command("sweep")(sweep_command)
-app.command("report")(report_command)
-app.command("router")(router_command)
-app.command("learner")(learner_command)
-app.command("overseer")(overseer_command)
-app.command("actor")(actor_command)
-app.command("estop")(estop_command)
-app.command("monitor")(monitor_command)
-app.command("bench")(bench_command)
-app.command("fuzz")(fuzz_command)
-app.command("up")(settings_command(UpSettings)(up_command))
-app.command("credentials")(settings_command(CredentialsSettings, config=False)(credentials_command))
-app.command("two-hosts")(settings_command(TwoHostSettings, config=False)(two_hosts_command))
-app.command("export")(export_command)
+app.command("rollout", cls=HelpCommand)(rollout_command)
+app.command("experiment", cls=HelpCommand)(experiment_command)
+app.command("sweep", cls=HelpCommand)(sweep_command)
+app.command("report", cls=HelpCommand)(report_command)
+app.command("router", cls=HelpCommand)(router_command)
+app.command("learner", cls=HelpCommand)(learner_command)
+app.command("overseer", cls=HelpCommand)(overseer_command)
+app.command("actor", cls=HelpCommand)(actor_command)
+app.command("estop", cls=HelpCommand)(estop_command)
+app.command("monitor", cls=HelpCommand)(monitor_command)
+app.command("bench", cls=HelpCommand)(bench_command)
+app.command("fuzz", cls=HelpCommand)(fuzz_command)
+app.command("up", cls=HelpCommand)(settings_command(UpSettings)(up_command))
+app.command("credentials", cls=HelpCommand)(settings_command(CredentialsSettings, config=False)(credentials_command))
+app.command("two-hosts", cls=HelpCommand)(settings_command(TwoHostSettings, config=False)(two_hosts_command))
+app.command("export", cls=HelpCommand)(export_command)
 app.add_typer(dataset_app, name="dataset")
 
 

@@ -20,9 +20,9 @@ from services.cli import app
 
 
 def help_text(args: list[str]) -> str:
-    """The `--help` of `lfi <args>` with the box drawing taken out and whitespace collapsed,
-    so that a help line that rich wrapped reads as one."""
-    result = CliRunner().invoke(app, args, env={"COLUMNS": "240"})
+    """The help of `lfi <args>` (`--help` read as `--help-all`: every option described,
+    the advanced ones too) with whitespace collapsed, so that a wrapped help line reads as one."""
+    result = CliRunner().invoke(app, [a if a != "--help" else "--help-all" for a in args], env={"COLUMNS": "240"})
     assert result.exit_code == 0, result.output
     return " ".join(re.sub(r"[│╭╮╰╯─]", " ", result.output).split())
 
@@ -36,7 +36,7 @@ def assert_help_documents(args: list[str], root: type) -> str:
         shown = _shown(leaf.default)
         if shown:
             doc = " ".join(leaf.doc.split())
-            assert re.search(re.escape(doc) + r" \[default: \(" + re.escape(str(shown)) + r"\)\]", text), (leaf.flag, shown)
+            assert re.search(re.escape(doc) + r" \[default: " + re.escape(str(shown)) + r"\]", text), (leaf.flag, shown)
     assert "--config " in text
     return text
 

@@ -17,7 +17,7 @@ from common.bus import BusSettings
 from common.collection import NoiseSettings
 from common.model_settings import Encoder
 from common.policy_kind import PolicyKind
-from common.settings import HIDDEN, flag
+from common.settings import ADVANCED, BUS, HIDDEN, LEARNING, RUN, WORLD, flag, panel
 from services.actor.backends import BackendSettings
 
 
@@ -41,36 +41,36 @@ class LinkSettings:
 class ActorServiceSettings:
     """One actor process."""
 
-    run: str = "default"
+    run: str = field(default="default", metadata=panel(RUN))
     """Run name: the key space lfi/<run> and the folder <runs-dir>/<run>."""
-    actor_id: str = field(default="car-0", metadata=flag("id"))
+    actor_id: str = field(default="car-0", metadata=flag("id") | panel(RUN))
     """This actor's id (unique within the run)."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=panel(RUN))
     """World seed of this actor (give each actor its own)."""
-    vehicle: BackendSettings = field(default_factory=BackendSettings)
+    vehicle: BackendSettings = field(default_factory=BackendSettings, metadata=panel(WORLD))
     """What this actor drives: highway-env, the pybullet truck, or the real truck."""
     noise: NoiseSettings = field(default_factory=NoiseSettings, metadata=HIDDEN)
-    policy: PolicyKind = PolicyKind.subgoal
+    policy: PolicyKind = field(default=PolicyKind.subgoal, metadata=panel(LEARNING))
     """Policy kind of the run's weights (the weights message says it too; a mismatch is refused)."""
-    encoder: Encoder = Encoder.small
+    encoder: Encoder = field(default=Encoder.small, metadata=panel(LEARNING))
     """ψ's trunk of the run's weights: small or resnet (the learner's --encoder)."""
-    runs_dir: str = "runs"
+    runs_dir: str = field(default="runs", metadata=panel(RUN))
     """Where <runs-dir>/<run>/spool/<id> (its unacknowledged segments) lives."""
     spool_dir: str | None = field(default=None, metadata=HIDDEN)
     """Where unacknowledged segments wait (default <runs-dir>/<run>/spool/<id>)."""
-    weights_key: str | None = None
+    weights_key: str | None = field(default=None, metadata=panel(BUS))
     """The learner's public key, which every weights message must be signed by (default <runs-dir>/<run>/signing/weights.pub;
     another host's actors get a copy of that file)."""
-    max_version_jump: int = 100
+    max_version_jump: int = field(default=100, metadata=panel(ADVANCED))
     """Refuse weights more than this many versions ahead of the ones driving until the learner's next version confirms them
     (one version per sync iteration, or per publish-every gradient steps in async: no stream of them skips 100 between two steps)."""
-    link: LinkSettings = field(default_factory=LinkSettings)
+    link: LinkSettings = field(default_factory=LinkSettings, metadata=panel(ADVANCED))
     """How it waits for verdicts: when it says so, when it sends a state again, when it gives up."""
-    camera_every_s: float = 0.5
+    camera_every_s: float = field(default=0.5, metadata=panel(ADVANCED))
     """Send the monitor a camera frame this often (driving time, s); 0 sends none."""
-    silence_s: float = 0.4
+    silence_s: float = field(default=0.4, metadata=panel(ADVANCED))
     """Real time: stop the vehicle when no verdict has come for this long, s."""
-    bus: BusSettings = field(default_factory=BusSettings)
+    bus: BusSettings = field(default_factory=BusSettings, metadata=panel(BUS))
     """How this actor joins the bus."""
 
     def __post_init__(self):

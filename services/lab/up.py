@@ -54,7 +54,7 @@ from common.acl import MONITOR, OVERSEER
 from common.backends import BackendName, SimulatorName
 from common.bus import BusSettings
 from common.credentials import SECRETS_NAME, Secrets
-from common.settings import CONFIG_NAME, dump, flag, without
+from common.settings import ADVANCED, BUS, CONFIG_NAME, RUN, dump, flag, panel, without
 from services.learner.settings import ExperimentSettings, LearnerServiceSettings
 
 if TYPE_CHECKING:
@@ -80,30 +80,30 @@ SEED_SPREAD = 100_000
 class UpSettings:
     """A bounded experiment on this machine, or (--connect) actors for another host's run."""
 
-    actors: int = 2
+    actors: int = field(default=2, metadata=panel(RUN))
     """Actors to start on this machine (the learner waits for this many)."""
     learner: LearnerServiceSettings = field(
         default_factory=lambda: LearnerServiceSettings(experiment=ExperimentSettings()), metadata=without("min_actors", "bus")
     )
     """What the learner runs: the experiment and its schedule (the file handed to it, runs/<run>/config.toml)."""
-    port: int = 7447
+    port: int = field(default=7447, metadata=panel(BUS))
     """Port of the router started on 127.0.0.1."""
-    viewer: Viewer = Viewer.none
+    viewer: Viewer = field(default=Viewer.none, metadata=panel(RUN))
     """Live Rerun viewer besides runs/<run>/monitor.rrd: none, spawn (a window) or serve (a web viewer; its address is printed)."""
-    connect: str | None = None
+    connect: str | None = field(default=None, metadata=panel(BUS))
     """Start only actors, joined to this router, e.g. tcp/HOST:7447 (another host runs the learner)."""
-    id_prefix: str | None = None
+    id_prefix: str | None = field(default=None, metadata=panel(ADVANCED))
     """Actor ids are <id-prefix>-<i>; default car or truck, or with --connect <this host's name>-car (truck)."""
-    secrets: str | None = None
+    secrets: str | None = field(default=None, metadata=panel(BUS))
     """The run's secrets folder (default <runs-dir>/<run>/secrets, made if missing); with --connect, the bundle the learner's host made for this one."""
-    insecure: bool = False
+    insecure: bool = field(default=False, metadata=panel(BUS))
     """Run the bus with no authentication, access control or encryption (anyone who reaches the router can steer the run); says so loudly."""
-    weights_key: str | None = None
+    weights_key: str | None = field(default=None, metadata=panel(BUS))
     """The learner's public key the actors verify weights with (default <runs-dir>/<run>/signing/weights.pub, made here
     for a local run; with --connect, the weights.pub of the --secrets bundle)."""
-    restarts: int = 3
+    restarts: int = field(default=3, metadata=panel(ADVANCED))
     """A service that crashes is restarted (the learner with --resume), at most this many times within --restart-window; 0: a crash ends the run."""
-    restart_window_s: float = field(default=300.0, metadata=flag("restart-window"))
+    restart_window_s: float = field(default=300.0, metadata=flag("restart-window") | panel(ADVANCED))
     """The window of --restarts, s: one more crash within it is a crash loop and ends the run."""
 
     def __post_init__(self):

@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from common.help import HelpCommand
 from common.options import settings_command
 from services.learner.settings import DatasetCheckSettings, LearnerServiceSettings, resolves
 
@@ -154,5 +155,5 @@ def dataset_repair_command(settings: DatasetCheckSettings, run: RunArgument):
     typer.echo(f"{run_dir / 'dataset'}: {len(lost)} damaged stretches recorded as lost" if lost else f"{run_dir / 'dataset'}: nothing to repair")
 
 
-dataset_app.command("check")(dataset_check_command)
-dataset_app.command("repair")(dataset_repair_command)
+dataset_app.command("check", cls=HelpCommand)(dataset_check_command)
+dataset_app.command("repair", cls=HelpCommand)(dataset_repair_command)

@@ -31,7 +31,7 @@ from common.collection import BacktrackSettings, CollectionMode, NoiseSettings
 from common.model_settings import ModelSettings
 from common.oversight import OverseerSettings, overseer_profile
 from common.policy_kind import PolicyKind
-from common.settings import HIDDEN, flag, only, panel, without
+from common.settings import ADVANCED, BUS, HIDDEN, LEARNING, RUN, WORLD, flag, only, panel, without
 from common.world import WorldSettings
 
 BUS_RUN = "default"
@@ -86,33 +86,33 @@ class LearnerSettings:
     """Gradient steps of iteration 0 (behaviour cloning on the demonstrations)."""
     steps_per_iteration: int = field(default=250, metadata=flag("train-steps"))
     """Gradient steps after each later iteration's data joins the set."""
-    train_epochs: float = 0.0
+    train_epochs: float = field(default=0.0, metadata=panel(ADVANCED))
     """When above 0, each later round trains this many passes over the labelled frames
     (batches of `batch_size`) if that is more than `train-steps`, so the training grows with
     the data set; 0 keeps the fixed `train-steps` whatever the data size."""
-    steer_weight: float = 1.0
+    steer_weight: float = field(default=1.0, metadata=panel(ADVANCED))
     """Weight of the steering term in L_Bottom = BCE(brake) + w·(steer − ŝteer)² (the paper's 1).
     On the highway the expert's steering varies by ~0.03 (full lock²) while the brake's
     cross-entropy starts at ~0.6, so at 1 the steering barely trains."""
-    augment_pad: int = 4
+    augment_pad: int = field(default=4, metadata=panel(ADVANCED))
     """Random-shift augmentation, pixels (0 turns it off)."""
-    negatives: NegativeSampling = NegativeSampling.NEAR
+    negatives: NegativeSampling = field(default=NegativeSampling.NEAR, metadata=panel(ADVANCED))
     """The triplet's random frame o_r: near keeps it more than k steps from o_{t+k} in the
     same episode, target only excludes o_{t+k} (the paper's τ ≠ t + k), any allows any step."""
     seed: int = field(default=0, metadata=HIDDEN)
     """Seed of sampling, augmentation, dropout and the initial weights; the experiment's --seed."""
-    threads: int = 2
+    threads: int = field(default=2, metadata=panel(RUN))
     """torch CPU threads (fixed, for reproducibility)."""
-    device: Device = Device.auto
+    device: Device = field(default=Device.auto, metadata=panel(RUN))
     """Where to train: auto (a GPU if torch sees one), cpu or cuda (an error without one)."""
-    precision: Precision = Precision.auto
+    precision: Precision = field(default=Precision.auto, metadata=panel(RUN))
     """fp32, or bf16 (autocast; weights stay float32); auto: bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs)."""
-    prefetch: int | None = None
+    prefetch: int | None = field(default=None, metadata=panel(ADVANCED))
     """Batches prepared ahead in a background thread while one trains; 0: none, drawn in the training loop; unset: 2 on
     a GPU, 0 on the CPU (where that thread takes cores from torch's own: 20-30 % fewer samples/s on 2 cores)."""
-    checkpoints_kept: int = 3
+    checkpoints_kept: int = field(default=3, metadata=panel(ADVANCED))
     """Checkpoints kept in <run>/checkpoints, the newest (each holds the model and Adam's moments: ~20 MB for the small encoder)."""
-    model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout"))
+    model: ModelSettings = field(default_factory=ModelSettings, metadata=only("encoder", "dropout") | panel(ADVANCED))
     """The network; its shape follows the policy, the backend's commands and the world's frames."""
 
     def round_steps(self, labelled_frames: int) -> int:
@@ -138,42 +138,42 @@ class LearnerSettings:
 class ExperimentSettings:
     """One run of the paper's protocol: behaviour cloning at iteration 0, then drive under the overseer, collect, retrain."""
 
-    run: str | None = None
+    run: str | None = field(default=None, metadata=panel(RUN))
     """Run name: the folder <runs-dir>/<run> and, on the bus, the key space lfi/<run> (unset: lfi experiment
     <world>-<policy>-<collect>-k<k>-s<seed>, lfi up <world>-<policy>-<collect>-<date>-<time>)."""
-    runs_dir: str = "runs"
+    runs_dir: str = field(default="runs", metadata=panel(RUN))
     """Where runs are written."""
-    policy: PolicyKind = PolicyKind.subgoal
+    policy: PolicyKind = field(default=PolicyKind.subgoal, metadata=panel(LEARNING))
     """subgoal (the paper's hierarchy) or branched (Codevilla et al.)."""
-    collect: CollectionMode = CollectionMode.lbb
+    collect: CollectionMode = field(default=CollectionMode.lbb, metadata=panel(LEARNING))
     """Collection mode after iteration 0: demo, col or lbb (learning by backtracking)."""
-    k: int = 5
+    k: int = field(default=5, metadata=panel(LEARNING))
     """Sub-goal horizon k, steps (the paper's best: 5); also the look-ahead kept in every segment."""
-    iterations: int = 4
+    iterations: int = field(default=4, metadata=panel(RUN))
     """Iterations, counting iteration 0 (behaviour cloning); each evaluates one policy version."""
-    minutes_per_iteration: float = 1.5
+    minutes_per_iteration: float = field(default=1.5, metadata=panel(RUN))
     """Simulated minutes the policy drives under oversight per iteration (each actor, on the bus)."""
-    bc_minutes: float = 3.0
+    bc_minutes: float = field(default=3.0, metadata=panel(RUN))
     """Simulated minutes of expert demonstration for iteration 0 (each actor, on the bus; the paper: 30)."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=panel(RUN))
     """Seed of the worlds, the overseer, sampling and the initial weights."""
-    backend: BackendName = BackendName.highway
+    backend: BackendName = field(default=BackendName.highway, metadata=panel(WORLD))
     """What the actors drive: highway (highway-env), truck-sim or truck; sets the policy's command branches."""
-    truck_scenario: TruckScenario = TruckScenario.mixed
+    truck_scenario: TruckScenario = field(default=TruckScenario.mixed, metadata=panel(WORLD))
     """truck-sim: mixed (each episode draws one of the four commands' scenarios) or one command's name."""
-    loss_log_every: int = 25
+    loss_log_every: int = field(default=25, metadata=panel(ADVANCED))
     """Gradient steps per line of losses/v<version>.jsonl (the mean of the window; one process only)."""
-    record_steps: bool = True
+    record_steps: bool = field(default=True, metadata=panel(ADVANCED))
     """Write steps/iter-<i>.npz for each drive and compute the live sub-goal distance (one process only)."""
-    world: WorldSettings = field(default_factory=WorldSettings, metadata=only("scenario", "traffic", "policy_hz") | panel("World"))
+    world: WorldSettings = field(default_factory=WorldSettings, metadata=only("scenario", "traffic", "policy_hz") | panel(WORLD))
     """The highway-env world (its scenario, traffic and step rate as options, the rest in a config file)."""
     overseer: OverseerSettings = field(
-        default_factory=OverseerSettings, metadata=only(renamed={"delay.seconds": "delay", "delay.jitter": "jitter"}) | panel("Overseer")
+        default_factory=OverseerSettings, metadata=only(renamed={"delay.seconds": "delay", "delay.jitter": "jitter"}) | panel(WORLD)
     )
     """The simulated overseer (its reaction delay as options, the rest in a config file)."""
-    backtrack: BacktrackSettings = field(default_factory=BacktrackSettings, metadata=only("m", "m_post") | panel("Collection"))
+    backtrack: BacktrackSettings = field(default_factory=BacktrackSettings, metadata=only("m", "m_post") | panel(LEARNING))
     """How steps become segments (M and M' as options; the mode and k follow --collect and --k)."""
-    learner: LearnerSettings = field(default_factory=LearnerSettings, metadata=panel("Training"))
+    learner: LearnerSettings = field(default_factory=LearnerSettings, metadata=panel(LEARNING))
     """How the learner trains."""
     noise: NoiseSettings = field(default_factory=NoiseSettings, metadata=HIDDEN)
     """Steering noise of the demonstrations (a config file's)."""
@@ -256,26 +256,26 @@ class LearnerServiceSettings:
     )
     """The protocol (run name default: the bus's `default`); what only one process uses, and the
     actors' step rate (their own), stay settings of the file."""
-    schedule: Schedule = Schedule.sync
+    schedule: Schedule = field(default=Schedule.sync, metadata=panel(LEARNING))
     """sync (the paper's iteration barrier) or async (actors and learner never wait for each other)."""
-    min_actors: int = 1
+    min_actors: int = field(default=1, metadata=panel(RUN))
     """Actors that must be alive before the first phase starts."""
-    phase_timeout_s: float = field(default=900.0, metadata=flag("phase-timeout"))
+    phase_timeout_s: float = field(default=900.0, metadata=flag("phase-timeout") | panel(ADVANCED))
     """Drop an actor from a phase when it has not reported this long after the phase began, s; with no report at all, announce the phase again."""
-    phase_attempts: int = 3
+    phase_attempts: int = field(default=3, metadata=panel(ADVANCED))
     """Phase timeouts in a row with no report at all before the learner gives up (exit status 3; --resume continues)."""
-    publish_every: int = 200
+    publish_every: int = field(default=200, metadata=panel(ADVANCED))
     """async: gradient steps trained after each batch of the actors' reports (a round); at most this many between published versions."""
-    publish_interval_s: float = field(default=5.0, metadata=flag("publish-interval"))
+    publish_interval_s: float = field(default=5.0, metadata=flag("publish-interval") | panel(ADVANCED))
     """async: also publish a version whenever a round has trained this long, s, before its publish-every steps are done
     (the same gradient steps, published sooner); 0: only after every publish-every steps."""
-    weights_bf16: bool = False
+    weights_bf16: bool = field(default=False, metadata=panel(ADVANCED))
     """Publish the weights as bfloat16: half the bytes to every actor, each weight rounded to 8 significant bits (actors widen them to float32 again)."""
-    disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait"))
+    disk_full_wait_s: float = field(default=30.0, metadata=flag("disk-full-wait") | panel(ADVANCED))
     """While the disk is full the run pauses: a checkpoint or metrics line is tried again this often, s (ingest answers "disk full" meanwhile)."""
-    ingest: IngestSettings = field(default_factory=IngestSettings, metadata=panel("Ingest"))
+    ingest: IngestSettings = field(default_factory=IngestSettings, metadata=panel(ADVANCED))
     """What the learner admits: the longest segment and each actor's quota."""
-    bus: BusSettings = field(default_factory=BusSettings)
+    bus: BusSettings = field(default_factory=BusSettings, metadata=panel(BUS))
     """How the learner joins the bus."""
 
     def __post_init__(self):

@@ -68,10 +68,10 @@ def test_derived_settings_are_no_options():
 
 
 def test_every_option_has_its_docstring_as_help():
-    out = invoke("--help").output
+    out = invoke("--help-all").output
     for leaf in leaves(UpSettings):
         assert f"--{leaf.flag}" in out and leaf.doc.split()[0] in out
-    assert "sync|async" in out and "none|spawn|serve" in out and "[default: (1.5)]" in out and "--config" in out
+    assert "sync|async" in out and "none|spawn|serve" in out and "[default: 1.5]" in out and "--config" in out
 
 
 @pytest.mark.parametrize(
