@@ -21,6 +21,7 @@ from pathlib import Path
 
 from common.durable import disk_full_at, write_all
 from common.metrics import RolloutMetrics
+from services.learner.device import precision_name
 from services.learner.learner import Learner
 
 log = logging.getLogger(__name__)
@@ -44,7 +45,14 @@ def iteration_line(iteration: int, version: int, metrics: RolloutMetrics, frames
         "train_s": terms.get("train_s"),
         "train_steps": learner.gradient_steps,
         "drive_s": drive_s,
+        **trained_in(learner),
     }
+
+
+def trained_in(learner: Learner) -> dict:
+    """What the training's numbers depend on besides the settings file: where it trained,
+    in which precision, with how many torch threads (docs/reproducibility.md)."""
+    return {"device": learner.device.type, "precision": precision_name(learner.dtype), "threads": learner.settings.threads, "seed": learner.settings.seed}
 
 
 def store_frames(learner: Learner) -> int:
@@ -102,4 +110,11 @@ def format_summary(lines: list[dict]) -> str:
             f"{line['drive_s']:.0f}",
         ]
         out.append(" | ".join(v.rjust(len(c)) for v, c in zip(values, cols)))
+    if lines and "precision" in lines[-1]:
+        out.append(trained_line(lines[-1]))
     return "\n".join(out)
+
+
+def trained_line(line: dict) -> str:
+    """The line under the table: what a run needs, besides the same settings, to repeat its columns but the timings."""
+    return f"trained on {line['device']} in {line['precision']}, {line['threads']} torch threads, seed {line['seed']}"
