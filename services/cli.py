@@ -62,10 +62,13 @@ def main(
 
 
 def run() -> None:
-    """The `lfi` entry point: the app, with an unreachable router or an unusable credentials file said in one line, not a traceback."""
+    """The `lfi` entry point: the app, with an unreachable router or an unusable credentials file said in one line,
+    not a traceback; started by a launcher, it ends with the launcher (`common.process.die_with_launcher`)."""
     from common.bus import BusUnreachable
     from common.credentials import CredentialsError
+    from common.process import die_with_launcher
 
+    die_with_launcher()  # a service that `lfi up` started ends when it does
     try:
         app()
     except (BusUnreachable, CredentialsError) as e:

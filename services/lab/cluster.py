@@ -35,6 +35,7 @@ import zenoh
 
 from common import keys
 from common.bus import AliveEvent, BusUnreachable, ZenohOptions, open_session, watch_alive
+from common.process import launcher_environment
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +47,12 @@ def lfi_command() -> list[str]:
 
 
 def child_environment() -> dict[str, str]:
-    """The launcher's environment for a service: unbuffered output (logs are read while it runs), and
-    without SDL_VIDEODRIVER, under which pygame ("dummy") renders highway-env's frames all black."""
+    """The launcher's environment for a service: unbuffered output (logs are read while it runs),
+    without SDL_VIDEODRIVER, under which pygame ("dummy") renders highway-env's frames all black,
+    and this launcher's pid, which the service must not outlive (`common.process.die_with_launcher`)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop("SDL_VIDEODRIVER", None)
-    return env
+    return launcher_environment(env)  # and it ends when this launcher does, however that ends
 
 
 class ServiceDied(RuntimeError):

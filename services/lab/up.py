@@ -264,7 +264,19 @@ class Interrupted(Exception):
 
 
 class CollisionError(RuntimeError):
-    """An actor id this launcher would start is already on the bus in that run."""
+    """An actor id this launcher would start is already on the bus in that run, or our router's port is taken."""
+
+
+def check_port_free(port: int) -> None:
+    """CollisionError naming who holds `port` on 127.0.0.1 (for an lfi router, its run), before our router fails on it."""
+    from common.process import describe_port_holder
+
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the router binds: a closed run's TIME_WAIT is no holder
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            raise CollisionError(describe_port_holder(port)) from None
 
 
 def say(message: str) -> None:
@@ -337,6 +349,7 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
 
         write_learner_config(s)
         ensure_key_pair(s.run_dir)  # before any actor asks for the public key; the learner signs with it
+        check_port_free(s.port)
         start(c, planned[0])
         planned = planned[1:]
     session = c.join(ZenohOptions(connect=[s.endpoint], credentials=s.credentials(MONITOR)), router=None if s.connect else "router")
