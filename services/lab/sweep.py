@@ -16,6 +16,9 @@ a Slurm array split one sweep::
 
     lfi sweep main --grid policy=branched,subgoal --grid collect=demo,col,lbb --grid seed=0,1,2 \\
         --set scenario=highway --shard $SLURM_ARRAY_TASK_ID/3 --jobs 2
+
+Without `--shard`, a task of a Slurm job array (``sbatch --array=0-2``) takes its shard
+from ``SLURM_ARRAY_TASK_ID`` and ``SLURM_ARRAY_TASK_COUNT`` (`slurm_shard`).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,6 +142,16 @@ def parse_shard(spec: str) -> tuple[int, int]:
     if not (n >= 1 and 0 <= i < n):
         raise SettingsError(f"--shard {spec}: need 0 <= I < N")
     return i, n
+
+
+def slurm_shard(env: Mapping[str, str]) -> str:
+    """The shard of a Slurm job array's task, ``I/N``: its task id counted from the array's
+    first (``SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN``) of ``SLURM_ARRAY_TASK_COUNT``
+    tasks; ``0/1`` (the whole grid) outside an array."""
+    if "SLURM_ARRAY_TASK_ID" not in env or "SLURM_ARRAY_TASK_COUNT" not in env:
+        return "0/1"
+    first = int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
+    return f"{int(env['SLURM_ARRAY_TASK_ID']) - first}/{int(env['SLURM_ARRAY_TASK_COUNT'])}"
 
 
 def shard(cells: Sequence[Cell], index: int, count: int) -> list[Cell]:

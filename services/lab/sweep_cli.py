@@ -3,6 +3,7 @@ and report.py). Heavy modules are imported inside the commands, so `lfi --help` 
 
 from __future__ import annotations
 
+import os
 from enum import Enum
 from typing import Annotated
 
@@ -19,7 +20,13 @@ def sweep_command(
     name: Annotated[str, typer.Argument(help="Sweep name: its cells go to <runs-dir>/<name>/<cell>/.")],
     grid: Annotated[list[str] | None, typer.Option("--grid", help="An axis of the grid, name=v1,v2,... (repeat for more axes). " + NAMES_HELP)] = None,
     fixed: Annotated[list[str] | None, typer.Option("--set", help="A setting every cell shares, name=value (repeatable).")] = None,
-    shard: Annotated[str, typer.Option(help="I/N: run only cells I, I+N, I+2N, ... of the grid (0-based), to split a sweep over machines.")] = "0/1",
+    shard: Annotated[
+        str | None,
+        typer.Option(
+            help="I/N: run only cells I, I+N, I+2N, ... of the grid (0-based), to split a sweep over machines; "
+            "unset: a Slurm array task's (SLURM_ARRAY_TASK_ID of SLURM_ARRAY_TASK_COUNT), else 0/1."
+        ),
+    ] = None,
     jobs: Annotated[int, typer.Option(help="Cells run side by side, each in its own process.")] = 1,
     threads: Annotated[int | None, typer.Option(help="torch threads per cell (default: cores / jobs).")] = None,
     runs_dir: Annotated[str, typer.Option(help="Where runs are written.")] = "runs",
@@ -30,13 +37,13 @@ def sweep_command(
     from common.logs import setup_logging
     from common.process import stop_on_signals
     from common.settings import SettingsError
-    from services.lab.sweep import SweepRunner, cell_settings, cell_state, default_threads, grid_cells, parse_assignment, parse_axes, parse_shard
+    from services.lab.sweep import SweepRunner, cell_settings, cell_state, default_threads, grid_cells, parse_assignment, parse_axes, parse_shard, slurm_shard
     from services.lab.sweep import shard as take_shard
 
     setup_logging("sweep", name)
     try:
         keys.validate_name(name, "sweep")  # the folder <runs-dir>/<sweep>
-        index, count = parse_shard(shard)
+        index, count = parse_shard(shard or slurm_shard(os.environ))
         cells = grid_cells(parse_axes(grid or []), [parse_assignment(spec) for spec in fixed or []])
         mine = take_shard(cells, index, count)
         per_cell = default_threads(jobs, threads)

@@ -193,3 +193,11 @@ def test_a_sweep_killed_mid_cell_skips_finished_cells_and_resumes_the_cut_one_ex
     for v in range(2):
         assert (cut / "losses" / f"v{v}.jsonl").read_text() == (ref_dir / "losses" / f"v{v}.jsonl").read_text()
     assert json.loads((cut / "cell.json").read_text())["settings"] == json.loads((ref_dir / "cell.json").read_text())["settings"]
+
+
+def test_a_slurm_array_task_takes_its_shard_from_the_environment():
+    from services.lab.sweep import slurm_shard
+
+    assert slurm_shard({}) == "0/1"
+    assert slurm_shard({"SLURM_ARRAY_TASK_ID": "2", "SLURM_ARRAY_TASK_COUNT": "3"}) == "2/3"
+    assert slurm_shard({"SLURM_ARRAY_TASK_ID": "5", "SLURM_ARRAY_TASK_COUNT": "4", "SLURM_ARRAY_TASK_MIN": "3"}) == "2/4"  # --array=3-6
