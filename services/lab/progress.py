@@ -152,6 +152,8 @@ def iteration_line(values: dict) -> dict:
     line["losses"] = {k.removeprefix("iteration/losses/"): v for k, v in values.items() if k.startswith("iteration/losses/")}
     line["train_s"] = values.get("iteration/train_s")
     line["drive_s"] = values.get("iteration/drive_s")
+    if "iteration/precision" in values:  # the table's last line: what it trained on and in (services.learner.run.trained_line)
+        line.update({name: values.get(f"iteration/{name}") for name in ("device", "precision", "threads", "seed")})
     return line
 
 

@@ -172,14 +172,7 @@ class LearnerService:
 
     def _publish_iteration(self, line: dict) -> None:
         """An iteration's metrics line on the bus (``iteration/<name>``), for the monitor's iteration plots."""
-        values = {"iteration": line["iteration"]}
-        for name, value in line.items():
-            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-                values[f"iteration/{name}"] = value
-        for name, value in (line.get("losses") or {}).items():
-            if isinstance(value, (int, float)) and math.isfinite(value):
-                values[f"iteration/losses/{name}"] = value
-        put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", values))
+        put_reliable(self.session, keys.metrics(self.run_name, "learner", "main"), encode_metrics("learner", "main", iteration_values(line)))
 
     def _answer_report(self, query: zenoh.Query) -> None:
         payload = query.payload
@@ -454,3 +447,20 @@ def _lag_stats(lags: list[int]) -> dict:
     if not lags:
         return {"min": 0, "mean": 0.0, "max": 0}
     return {"min": min(lags), "mean": sum(lags) / len(lags), "max": max(lags)}
+
+
+def iteration_values(line: dict) -> dict:
+    """A metrics line as the learner's metrics values (``iteration/<name>``): its finite
+    numbers, its losses, and the device and precision it trained on and in (the table's
+    last line, `services.learner.run.trained_line`, as `lfi up --connect` prints it)."""
+    values = {"iteration": line["iteration"]}
+    for name, value in line.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            values[f"iteration/{name}"] = value
+    for name in ("device", "precision"):
+        if isinstance(line.get(name), str):
+            values[f"iteration/{name}"] = line[name]
+    for name, value in (line.get("losses") or {}).items():
+        if isinstance(value, (int, float)) and math.isfinite(value):
+            values[f"iteration/losses/{name}"] = value
+    return values

@@ -5,6 +5,7 @@ import io
 from common.codec import MetricsMessage, ScheduleMessage, decode_metrics, encode_metrics
 from services.lab.progress import PlainView, RunProgress, clock, headline, iteration_line
 from services.learner.run import format_summary
+from services.learner.service import iteration_values
 
 
 def schedule(iteration, phase, minutes=1.0, continuous=False):
@@ -62,13 +63,13 @@ def test_the_table_rebuilt_from_the_bus_is_the_table_of_metrics_jsonl():
     line = {
         "iteration": 1, "policy_version": 1, "distance_without_intervention": 14.93, "time_without_intervention": 1.4999, "takeovers": 8,
         "frames_added": 92, "dataset_frames": 283, "losses": {"loss": 1.09961, "bc": 0.5}, "train_s": 11.2, "drive_s": 1.4, "actors": 2,
+        "device": "cpu", "precision": "bf16", "threads": 2, "seed": 0,
     }  # fmt: skip
-    published = {"iteration": 1}  # what LearnerService._publish_iteration puts on learner/main/metrics
-    published |= {f"iteration/{k}": v for k, v in line.items() if isinstance(v, (int, float))}
-    published |= {f"iteration/losses/{k}": v for k, v in line["losses"].items()}
+    published = iteration_values(line)  # what LearnerService._publish_iteration puts on learner/main/metrics
     p = RunProgress()
     p.on_metrics(decode_metrics(encode_metrics("learner", "main", published)))
     assert format_summary([p.lines[1]]) == format_summary([line])
+    assert format_summary([p.lines[1]]).splitlines()[-1] == "trained on cpu in bf16, 2 torch threads, seed 0"
     no_training = iteration_line({"iteration": 0, **{f"iteration/{k}": v for k, v in line.items() if k not in ("losses", "train_s")}})
     assert format_summary([no_training]).splitlines()[1].split(" | ")[-3:] == ["   -", "      -", "      1"]
 
