@@ -117,4 +117,8 @@ def format_summary(lines: list[dict]) -> str:
 
 def trained_line(line: dict) -> str:
     """The line under the table: what a run needs, besides the same settings, to repeat its columns but the timings."""
-    return f"trained on {line['device']} in {line['precision']}, {line['threads']} torch threads, seed {line['seed']}"
+    return f"trained on {line['device']} in {line['precision']}, {torch_threads(line['threads'])}, seed {line['seed']}"
+
+
+def torch_threads(n: int) -> str:
+    return f"{n} torch thread" if n == 1 else f"{n} torch threads"

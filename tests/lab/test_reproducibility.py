@@ -37,7 +37,7 @@ def test_two_processes_with_the_same_settings_write_the_same_metrics(tmp_path):
     assert {(line["device"], line["precision"], line["threads"], line["seed"]) for line in a} == {("cpu", "fp32", 1, 5)}
     for out in (out_a, out_b):
         table = out[out.index("iter | version") :].splitlines()
-        assert table[3] == "trained on cpu in fp32, 1 torch threads, seed 5", table
+        assert table[3] == "trained on cpu in fp32, 1 torch thread, seed 5", table
     assert [row.split(" | ")[2:7] for row in out_a.splitlines() if row.startswith("   ")] == [
         row.split(" | ")[2:7] for row in out_b.splitlines() if row.startswith("   ")
     ]  # the table's columns but the timings, as printed
