@@ -22,6 +22,7 @@ from services.lab.report import (
     frames_per_intervention_stats,
     has_axis,
 )
+from services.learner.run import torch_threads
 
 
 def sections(report: Report, figures: list[str]) -> list[str]:
@@ -169,7 +170,38 @@ def cost(report: Report) -> list[str]:
     if rates:
         median, low, high = statistics.median(rates), min(rates), max(rates)
         out.append(f"Training samples/s per round: median {median:.0f} (range {low:.0f}–{high:.0f}); torch threads per cell as in each cell.json.")
-    return out + [""]
+    return out + trained_on(report) + [""]
+
+
+def trained_on(report: Report) -> list[str]:
+    """What the cells trained on and in (their last metrics line's device, precision and
+    threads), and a warning where shards that ran apart trained on different devices or
+    in different precisions: their numbers then differ by more than the seeds."""
+    kinds: dict[tuple[str, str, str], list[str]] = {}
+    for cell in report.cells:
+        last = cell.lines[-1]
+        kind = (str(last["device"]), str(last["precision"]), str(last["threads"])) if "precision" in last else ("?", "?", "?")
+        kinds.setdefault(kind, []).append(cell.name)
+
+    def says(kind: tuple[str, str, str]) -> str:
+        if kind[0] == "?":
+            return "an unrecorded device and precision (metrics written before they were)"
+        return f"{kind[0]} in {kind[1]}, {torch_threads(int(kind[2]))}"
+
+    if len(kinds) == 1:
+        ((kind, names),) = kinds.items()
+        return [f"Trained on {says(kind)} (all {_cells(len(names))})."]
+    out = ["Trained on:"] + [f"- {says(kind)}: {_cells(len(names))} ({', '.join(names)})" for kind, names in sorted(kinds.items())]
+    if len({kind[:2] for kind in kinds}) > 1:
+        out.append(
+            "**The cells trained on different devices or in different precisions**: their numbers differ by more than the seeds "
+            "(docs/reproducibility.md); rerun them with one `--set precision=...` (and device) to compare."
+        )
+    return out
+
+
+def _cells(n: int) -> str:
+    return f"{n} cell" if n == 1 else f"{n} cells"
 
 
 def sweep_span(report: Report) -> tuple[float, float]:

@@ -213,6 +213,30 @@ def test_the_cost_section_sums_the_cells_timings(tmp_path):
     # 3 cells x 2 lines: 6 min of training, 3 of driving; the rates 900, 901, 1100, 1101, 1300, 1301
     assert "training 6 min, driving 3 min" in text
     assert "median 1100 (range 900–1301)" in text
+    assert "Trained on an unrecorded device and precision" in text  # lines written before they said
+
+
+def test_the_cost_section_says_what_the_cells_trained_on_and_warns_when_shards_differ(tmp_path):
+    from services.lab.report_md import cost
+
+    def cell(d, seed, device, precision, threads):
+        _cell(d, f"s{seed}", {"seed": str(seed)}, [dict(_line(0, 100.0), device=device, precision=precision, threads=threads, seed=seed)])
+
+    def text(d):
+        return "\n".join(cost(build_report(load_sweep(d), sweep=d.name)))
+
+    one = tmp_path / "one"
+    cell(one, 0, "cpu", "fp32", 2)
+    cell(one, 1, "cpu", "fp32", 2)
+    assert "Trained on cpu in fp32, 2 torch threads (all 2 cells)." in text(one)
+    merged = tmp_path / "merged"  # shards that ran apart: other thread counts, one node with bf16 (auto)
+    cell(merged, 0, "cpu", "fp32", 2)
+    cell(merged, 1, "cpu", "fp32", 2)
+    cell(merged, 2, "cpu", "fp32", 4)
+    assert "- cpu in fp32, 2 torch threads: 2 cells (s0, s1)" in text(merged) and "- cpu in fp32, 4 torch threads: 1 cell (s2)" in text(merged)
+    assert "different precisions" not in text(merged)  # threads move only the last bits
+    cell(merged, 3, "cpu", "bf16", 2)
+    assert "- cpu in bf16, 2 torch threads: 1 cell (s3)" in text(merged) and "different devices or in different precisions" in text(merged)
 
 
 def test_the_action_fit_of_known_predictions():

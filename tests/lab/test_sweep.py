@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -201,3 +202,40 @@ def test_a_slurm_array_task_takes_its_shard_from_the_environment():
     assert slurm_shard({}) == "0/1"
     assert slurm_shard({"SLURM_ARRAY_TASK_ID": "2", "SLURM_ARRAY_TASK_COUNT": "3"}) == "2/3"
     assert slurm_shard({"SLURM_ARRAY_TASK_ID": "5", "SLURM_ARRAY_TASK_COUNT": "4", "SLURM_ARRAY_TASK_MIN": "3"}) == "2/4"  # --array=3-6
+
+
+def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_whole(tmp_path):
+    """docs/sweeps.md's job array in small: two processes at once, each told only its
+    SLURM_ARRAY_TASK_ID of SLURM_ARRAY_TASK_COUNT, run their halves of a grid of two seeds
+    into one sweep folder; `lfi report` over it reports every cell once, the two seeds of
+    the two tasks in one group (a cell is a process of ~10 s of CPU: two keep it short)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("SDL_VIDEODRIVER", None)
+    argv = [sys.executable, "-m", "services.cli", "sweep", "split", "--runs-dir", str(tmp_path), "--grid", "seed=0,1", "--threads", "1"]
+    tiny = {**dict(spec.split("=") for spec in TINY), "iterations": "1", "bc-minutes": "0.1", "minutes_per_iteration": "0.1", "precision": "fp32"}
+    for spec in (f"{k}={v}" for k, v in tiny.items()):
+        argv += ["--set", spec]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+    tasks = [subprocess.Popen(argv, cwd=REPO, env={**env, "SLURM_ARRAY_TASK_ID": str(i), "SLURM_ARRAY_TASK_COUNT": "2"}, **pipes) for i in range(2)]
+    outs = [task.communicate(timeout=240)[0] for task in tasks]
+    for i, (task, out) in enumerate(zip(tasks, outs)):
+        print(f"--- task {i}\n{out}", end="")
+        assert task.returncode == 0, out
+        assert f"1 of 2 cells (shard {i}/2)" in out and f"s{i}: finished in" in out and "1/1 cells done" in out
+    ran = [m for out in outs for m in re.findall(r"\| (\S+): finished in", out)]
+    cells = ["s0", "s1"]
+    assert sorted(ran) == cells, outs  # each cell ran once, in one of the two tasks
+
+    lfi_report = [sys.executable, "-m", "services.cli", "report", "split", "--runs-dir", str(tmp_path)]
+    report = subprocess.run(lfi_report, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert report.returncode == 0, report.stdout + report.stderr
+    md = (tmp_path / "split" / "report" / "report.md").read_text()
+    print(f"--- lfi report\n{report.stdout}--- report.md (its header and failures table)")
+    print("\n".join(line for line in md.splitlines() if line.startswith(("2 cells", "| cell", "| s0 ", "| s1 ", "Trained on"))))
+    assert "2 cells in 1 groups (2 seeds each)" in md
+    rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and line.split("|")[1].strip() in cells]
+    assert sorted(rows) == cells  # the failures table: a row per cell, each once
+    assert "Trained on cpu in fp32, 1 torch thread (all 2 cells)." in md
+    table = (tmp_path / "split" / "report" / "table.csv").read_text().splitlines()
+    assert {line.split(",")[0] for line in table[1:]} == {"all"}
+    assert {line.split(",")[4] for line in table[1:]} == {"2"}  # every number over both tasks' seeds
