@@ -4,7 +4,7 @@ Run as a script by tests/test_outsider.py against a live run (``python tests/out
 SPEC.json``, the spec naming the endpoint, the run, and the credentials files it holds:
 none, a made-up user, then stolen ones of an actor, the monitor and the e-stop role). It
 prints one JSON object of counts. Each forged message is a valid one (a real message seen
-on the bus and altered with msgpack, or built from the wire format the README tables), so
+on the bus and altered with msgpack, or built from the wire format docs/bus.md tables), so
 that only the bus's access control stands between it and the services; the weights alone
 carry the learner's signature, which an outsider cannot remake, so forged weights keep the
 real ones' signature (the actors' second line of defence, on an open bus too). A witness session
@@ -110,7 +110,7 @@ def altered(payload: bytes, **changes) -> bytes:
 
 
 SIGNED_MAGIC, SIGNATURE_BYTES = b"LFW2", 64
-"""The signed weights frame the README tables: magic, an Ed25519 signature, the message."""
+"""The signed weights frame docs/bus.md tables: magic, an Ed25519 signature, the message."""
 
 
 def altered_weights(signed: bytes, **changes) -> bytes:

@@ -1,4 +1,4 @@
-"""The README's multi-host recipe on loopback, secured as by default: host A makes the run's secrets and a
+"""The multi-host recipe of docs/running.md on loopback, secured as by default: host A makes the run's secrets and a
 bundle for host B's actors (their credentials and the run's weights public key), and runs its router (TLS
 towards "the LAN", here a second loopback port), learner and overseer, each as its own user; host B's
 router meshes with A's over TLS with the bundle, and its actors start by `lfi up --connect --secrets

@@ -1,6 +1,6 @@
 """`lfi bench`: what the distributed system costs, measured against one process in the same run.
 
-Prints one table per measurement (numbers go into the README):
+Prints one table per measurement (numbers go into docs/benchmarks.md):
 
 1. actor steps/s through the full stack (router, overseer process, lockstep verdicts,
    policy inference, telemetry, segments shipped to a learner) against the same

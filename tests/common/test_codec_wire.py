@@ -1,7 +1,7 @@
 """The wire format does not drift: payloads recorded from the hand-written codec of commit
 6d16239 (tests/data/make_codec_payloads.py) decode into the very objects that codec made,
 re-encode into the very bytes, and a plain msgpack client reads and writes them as the
-README's table says."""
+table of docs/bus.md says."""
 
 import importlib.util
 import math
@@ -69,22 +69,21 @@ def test_the_recorder_reproduces_the_fixtures_byte_for_byte(tmp_path):
             assert (tmp_path / f"{case}{suffix}").read_bytes() == (PAYLOADS / f"{case}{suffix}").read_bytes(), case + suffix
 
 
-# -- a plain client, as the README's "The bus: keys and messages" describes it ------------------
+# -- a plain client, as docs/bus.md describes it -------------------------------------------------
 
 
-def _readme_client():
-    """The plain client of the README's "The bus: keys and messages", run as it is printed there."""
-    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    section = text[text.index("## The bus: keys and messages") :]
-    start = section.index("```python\n") + len("```python\n")
-    code = section[start : section.index("```", start)]
+def _plain_client():
+    """The plain client of docs/bus.md (its first python block), run as it is printed there."""
+    text = (Path(__file__).resolve().parents[2] / "docs" / "bus.md").read_text()
+    start = text.index("```python\n") + len("```python\n")
+    code = text[start : text.index("```", start)]
     namespace: dict = {}
-    exec(compile(code, "README.md", "exec"), namespace)
+    exec(compile(code, "docs/bus.md", "exec"), namespace)
     return namespace["read"]
 
 
-def test_the_readme_plain_client_reads_every_kind():
-    read = _readme_client()
+def test_the_plain_client_of_the_docs_reads_every_kind():
+    read = _plain_client()
     for case in CASES:
         msg = read((PAYLOADS / f"{case}.msgpack").read_bytes())
         assert msg["v"] == 1 and msg["kind"] == case.rsplit("_", 1)[0]

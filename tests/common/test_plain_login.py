@@ -1,4 +1,4 @@
-"""The README's plain client on a secured run's bus, run as it is printed there: `login`
+"""docs/bus.md's plain client on a secured run's bus, run as it is printed there: `login`
 (the monitor's user and password from the run's secrets as Zenoh's transport/auth/usrpwd)
 and `read` (a message as plain Python) follow what the learner publishes through a
 secured router of the run; without the login, or with a wrong password, the router

@@ -6,7 +6,7 @@ decodes them with the codec of the day and compares the objects with the recorde
 ones, so the wire format cannot drift unnoticed. For each case ``<kind>_<n>``:
 
 - ``<kind>_<n>.msgpack``: the payload, as an encoder produced it (or, for the cases made
-  by `_hand`, a plain msgpack client following the README's table);
+  by `_hand`, a plain msgpack client following the table of docs/bus.md);
 - ``<kind>_<n>.expect.msgpack``: `describe` of what the decoder returned for it.
 
 Rerun only to add cases, and then from the codec the fixtures are meant to pin::
@@ -101,7 +101,7 @@ def _features(command: int, truck: bool = False, **changes):
 
 
 def _hand(kind: str, body: dict, single_float: bool = False) -> bytes:
-    """A payload as a plain msgpack client writes it (README: a map with "v" and "kind")."""
+    """A payload as a plain msgpack client writes it (docs/bus.md: a map with "v" and "kind")."""
     return msgpack.packb({"v": 1, "kind": kind, **body}, use_bin_type=True, use_single_float=single_float)
 
 

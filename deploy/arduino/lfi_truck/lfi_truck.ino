@@ -13,8 +13,8 @@
 //
 // Set CENTRE_US and NEUTRAL_US to the truck settings' steering.centre_us and
 // throttle.neutral_us, and the pins to your wiring. Use serial.settle_s = 2 in the
-// truck settings: most boards reset when the port opens (see the README's
-// troubleshooting). Build: arduino-cli compile --fqbn arduino:avr:uno deploy/arduino/lfi_truck
+// truck settings: most boards reset when the port opens (see
+// docs/troubleshooting.md). Build: arduino-cli compile --fqbn arduino:avr:uno deploy/arduino/lfi_truck
 // (or the Arduino IDE, or Debian's arduino-mk).
 
 #include <Servo.h>
