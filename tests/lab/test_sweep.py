@@ -206,12 +206,13 @@ def test_a_slurm_array_task_takes_its_shard_from_the_environment():
 
 def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_whole(tmp_path):
     """docs/sweeps.md's job array in small: two processes at once, each told only its
-    SLURM_ARRAY_TASK_ID of SLURM_ARRAY_TASK_COUNT, run their halves of a grid of two seeds
-    into one sweep folder; `lfi report` over it reports every cell once, the two seeds of
-    the two tasks in one group (a cell is a process of ~10 s of CPU: two keep it short)."""
+    SLURM_ARRAY_TASK_ID of SLURM_ARRAY_TASK_COUNT, run their halves of a 2 policies x 2 seeds
+    grid into one sweep folder (round robin: each policy's seed 0 in task 0, seed 1 in task
+    1); `lfi report` over it reports every cell once, each group over both tasks' seeds."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("SDL_VIDEODRIVER", None)
-    argv = [sys.executable, "-m", "services.cli", "sweep", "split", "--runs-dir", str(tmp_path), "--grid", "seed=0,1", "--threads", "1"]
+    argv = [sys.executable, "-m", "services.cli", "sweep", "split", "--runs-dir", str(tmp_path), "--threads", "1"]
+    argv += ["--grid", "policy=branched,subgoal", "--grid", "seed=0,1"]
     tiny = {**dict(spec.split("=") for spec in TINY), "iterations": "1", "bc-minutes": "0.1", "minutes_per_iteration": "0.1", "precision": "fp32"}
     for spec in (f"{k}={v}" for k, v in tiny.items()):
         argv += ["--set", spec]
@@ -221,9 +222,10 @@ def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_who
     for i, (task, out) in enumerate(zip(tasks, outs)):
         print(f"--- task {i}\n{out}", end="")
         assert task.returncode == 0, out
-        assert f"1 of 2 cells (shard {i}/2)" in out and f"s{i}: finished in" in out and "1/1 cells done" in out
+        assert f"2 of 4 cells (shard {i}/2)" in out and "2/2 cells done" in out
+        assert f"branched-s{i}: finished in" in out and f"subgoal-s{i}: finished in" in out
     ran = [m for out in outs for m in re.findall(r"\| (\S+): finished in", out)]
-    cells = ["s0", "s1"]
+    cells = ["branched-s0", "branched-s1", "subgoal-s0", "subgoal-s1"]
     assert sorted(ran) == cells, outs  # each cell ran once, in one of the two tasks
 
     lfi_report = [sys.executable, "-m", "services.cli", "report", "split", "--runs-dir", str(tmp_path)]
@@ -231,11 +233,11 @@ def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_who
     assert report.returncode == 0, report.stdout + report.stderr
     md = (tmp_path / "split" / "report" / "report.md").read_text()
     print(f"--- lfi report\n{report.stdout}--- report.md (its header and failures table)")
-    print("\n".join(line for line in md.splitlines() if line.startswith(("2 cells", "| cell", "| s0 ", "| s1 ", "Trained on"))))
-    assert "2 cells in 1 groups (2 seeds each)" in md
+    print("\n".join(line for line in md.splitlines() if line.startswith(("4 cells", "| cell", "| branched-", "| subgoal-", "Trained on"))))
+    assert "4 cells in 2 groups (2 seeds each)" in md
     rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and line.split("|")[1].strip() in cells]
     assert sorted(rows) == cells  # the failures table: a row per cell, each once
-    assert "Trained on cpu in fp32, 1 torch thread (all 2 cells)." in md
+    assert "Trained on cpu in fp32, 1 torch thread (all 4 cells)." in md
     table = (tmp_path / "split" / "report" / "table.csv").read_text().splitlines()
-    assert {line.split(",")[0] for line in table[1:]} == {"all"}
+    assert {line.split(",")[0] for line in table[1:]} == {"branched", "subgoal"}
     assert {line.split(",")[4] for line in table[1:]} == {"2"}  # every number over both tasks' seeds
