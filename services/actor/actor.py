@@ -60,6 +60,10 @@ class OverseerLink(Protocol):
 
     def silent_s(self) -> float: ...
 
+    def opinion(self) -> np.ndarray | None:
+        """The expert's action at the step just judged, whoever drives it, where the link can tell (the dagger mode's label)."""
+        ...
+
 
 class LocalOverseerLink:
     """An overseer in the same process: the verdict is ready as soon as it is asked."""

@@ -44,6 +44,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from common import keys, latency
@@ -211,6 +212,10 @@ class BusOverseerLink:
                 self._put()
                 backoff = min(2 * backoff, RESEND_MAX_S)
                 resend_at = now + backoff
+
+    def opinion(self) -> np.ndarray | None:
+        """None: the expert's opinion at a step it does not drive stays with the overseer (dagger runs in one process)."""
+        return None
 
     def latest(self, episode: int) -> Verdict | None:
         """Real time: the newest verdict that has arrived for `episode` (the latest one wins)."""

@@ -24,6 +24,7 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -144,7 +145,7 @@ def fit(
             n = min(every, steps - done)
             terms = learner.train(n, progress_every=0)
             done += n
-            line = {"steps": done, "loss": terms["loss"], "steer_weight": learner.steer_weight, "train_s": time.perf_counter() - start}
+            line: dict[str, Any] = {"steps": done, "loss": terms["loss"], "steer_weight": learner.steer_weight, "train_s": time.perf_counter() - start}
             line |= fit_terms(arrays["command"], arrays["label"], *predict(learner.model, arrays))
             lines.append(line)
             print(describe(line), flush=True)

@@ -17,10 +17,10 @@ from services.learner.settings import ExperimentSettings, LearnerServiceSettings
 UP_SH_DEFAULTS = {
     "policy": "subgoal", "collect": "lbb", "k": 5, "iterations": 4, "minutes-per-iteration": 1.5, "bc-minutes": 3.0, "seed": 0,
     "backend": "highway", "truck-scenario": "mixed", "scenario": "highway", "traffic": None, "delay": 0.5, "jitter": 0.0,
-    "m": 5, "m-post": None, "batch-size": 64, "lr": 3e-4, "bc-steps": 400, "train-steps": 250, "augment-pad": 4, "threads": 2,
+    "m": 5, "m-post": None, "batch-size": 64, "lr": 3e-4, "bc-steps": 400, "train-steps": 250, "augment-pad": 0, "threads": 2,
     "dropout": 0.5, "runs-dir": "runs", "negatives": "near", "policy-hz": 5.0, "loss-log-every": 25, "record-steps": True,
-    "device": "auto", "precision": "auto", "prefetch": None, "encoder": "small", "checkpoints-kept": 3, "train-epochs": 0.0, "steer-weight": 1.0,
-    "bank-episodes": 6, "bank-seconds": 120.0,
+    "device": "auto", "precision": "auto", "prefetch": None, "encoder": "small", "checkpoints-kept": 3, "train-epochs": 0.0, "steer-weight": 0.0,
+    "command-balance": 0.5, "bank-episodes": 6, "bank-seconds": 120.0,
 }  # fmt: skip
 ONE_PROCESS_ONLY = {"loss-log-every", "record-steps", "policy-hz", "bank-episodes", "bank-seconds"}
 """Options of lfi experiment that the learner on the bus has no use for (the actors' step rate is their own): file settings there."""
@@ -41,11 +41,13 @@ def defaults(cls) -> dict:
 def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     experiment, learner, up = defaults(ExperimentSettings), defaults(LearnerServiceSettings), defaults(UpSettings)
     assert {k: experiment[k] for k in UP_SH_DEFAULTS} == UP_SH_DEFAULTS
-    assert len(experiment) == 37 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
+    assert len(experiment) == 38 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
     shared = experiment.keys() - {"run"} - ONE_PROCESS_ONLY
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
-    assert not ONE_PROCESS_ONLY & (learner.keys() | up.keys())
+    # lfi up scores each version after the run, on a small bank of its own
+    assert not ONE_PROCESS_ONLY & learner.keys() and ONE_PROCESS_ONLY & up.keys() == {"bank-episodes", "bank-seconds"}
+    assert (up["bank-episodes"], up["bank-seconds"]) == (2, 60.0)
     ingest = {"max-segment-steps", "quota-window-s", "quota-segments", "quota-mb"}
     bus = {"connect", "listen", "zenoh-mode", "zenoh-config", "credentials"}
     learner_own = {"schedule", "min-actors", "phase-timeout", "phase-attempts", "publish-every", "publish-interval", "weights-bf16", "disk-full-wait"}
@@ -69,10 +71,10 @@ def test_derived_settings_are_no_options():
 
 
 def test_every_option_has_its_docstring_as_help():
-    out = invoke("--help").output
+    out = invoke("--help-all").output
     for leaf in leaves(UpSettings):
         assert f"--{leaf.flag}" in out and leaf.doc.split()[0] in out
-    assert "sync|async" in out and "none|spawn|serve" in out and "[default: (1.5)]" in out and "--config" in out
+    assert "sync|async" in out and "none|spawn|serve" in out and "[default: 1.5]" in out and "--config" in out
 
 
 @pytest.mark.parametrize(
