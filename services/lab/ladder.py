@@ -49,9 +49,9 @@ def demonstrations(s: ExperimentSettings, minutes: float, first_seed: int, direc
     from services.learner.learner import Learner
 
     done = directory / "complete"
+    if done.exists():  # read only: fits beside each other share their demonstrations
+        return SegmentStore(directory / "dataset", read_only=True)
     store = SegmentStore(directory / "dataset")
-    if done.exists():
-        return store
     learner = Learner(dataclasses.replace(s.learner, threads=1), store)
     demo = dataclasses.replace(s.backtrack, mode="demo")
     metrics, kept = drive(s, learner, ZeroPolicy(), first_seed, minutes, demo, s.overseer, noise=SteeringNoise(s.noise, seed=first_seed))
