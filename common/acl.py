@@ -1,7 +1,7 @@
 """Who may do what on a run's bus: each role's grants over the key space, as Zenoh's `access_control` block.
 
 This module owns the access-control list every secured router of a run enforces
-(`services/router.py` loads it; `services/lab/credentials.py` writes it beside the
+(`services/router.py` loads it; `services/lab/launcher/credentials.py` writes it beside the
 run's credentials). Zenoh names each user at the handshake (user/password
 authentication), and its ACL decides per message, per direction and per key
 expression; anything not granted here is refused (``default_permission: deny``).

@@ -1,4 +1,4 @@
-"""The fixed test bank's settings, apart from what drives it (services/lab/evaluate.py),
+"""The fixed test bank's settings, apart from what drives it (services/lab/experiments/evaluate.py),
 so that the experiment's settings can name a bank without loading a simulator.
 
 A bank is `episodes` highway-env (or truck-sim) episodes of `episode_seconds` each, reset

@@ -1,7 +1,7 @@
 """A run's secrets on disk, and how a session logs in with them: credentials files and the secrets folder.
 
 This module owns the layout that `lfi credentials` and `lfi up` write
-(`services/lab/credentials.py`) and that the services read: a folder
+(`services/lab/launcher/credentials.py`) and that the services read: a folder
 ``runs/<run>/secrets/`` (mode 0700; every file 0600) holding
 
 - ``users/<user>.json``: one credentials file per user (the roles of `common.acl.ROLES`

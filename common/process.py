@@ -41,7 +41,7 @@ def stop_on_signals() -> threading.Event:
 
 
 LAUNCHER_ENV = "LFI_LAUNCHER_PID"
-"""Set by a launcher (`services/lab/cluster.py`) in each service's environment: the pid the service must not outlive."""
+"""Set by a launcher (`services/lab/launcher/cluster.py`) in each service's environment: the pid the service must not outlive."""
 
 LAUNCHER_GONE_GRACE_S = 1.0
 """After its launcher dies, how long a service has to stop by itself (SIGTERM) before it exits anyway."""

@@ -4,7 +4,7 @@ Episode ids are the seeds episodes were reset with, and segment ids are built fr
 episode ids, so these ranges are what keeps ids unique within a run, and what makes one
 actor on the bus collect exactly what the in-process experiment collects.
 
-The test bank (`bank_seed`, services/lab/evaluate.py) has a range of its own, above
+The test bank (`bank_seed`, services/lab/experiments/evaluate.py) has a range of its own, above
 every seed that drives training data: a run's seed is below `MAX_RUN_SEED`, an
 iteration's index (the async actors' chunks included) below `MAX_ITERATION_INDEX`, so
 every demonstration or iteration episode is below ``MAX_RUN_SEED +

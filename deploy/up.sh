@@ -5,7 +5,7 @@
 # Everything lands in runs/<run>/ (config.toml, metrics.jsonl, dataset/, checkpoints/,
 # spool/, logs/<service>.log). Ctrl-C or TERM stops every process it started.
 #
-# This script sets up .venv if needed and hands over to `lfi up` (services/lab/up.py),
+# This script sets up .venv if needed and hands over to `lfi up` (services/lab/launcher/up.py),
 # which takes the same flags: deploy/up.sh --help lists them.
 set -euo pipefail
 cd "$(dirname "$0")/.."

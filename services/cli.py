@@ -10,13 +10,13 @@ import typer
 from common.help import HelpCommand
 from common.options import settings_command
 from services.actor.cli import actor_command, estop_command
-from services.lab.bench import bench_command
-from services.lab.cli import evaluate_command, experiment_command, rollout_command
-from services.lab.credentials import CredentialsSettings, credentials_command
-from services.lab.fuzz_cli import fuzz_command
-from services.lab.sweep_cli import report_command, sweep_command
-from services.lab.two_hosts import TwoHostSettings, two_hosts_command
-from services.lab.up import UpSettings, up_command
+from services.lab.experiments.cli import evaluate_command, experiment_command, rollout_command
+from services.lab.experiments.sweep_cli import report_command, sweep_command
+from services.lab.launcher.credentials import CredentialsSettings, credentials_command
+from services.lab.launcher.up import UpSettings, up_command
+from services.lab.proofs.bench import bench_command
+from services.lab.proofs.fuzz_cli import fuzz_command
+from services.lab.proofs.two_hosts import TwoHostSettings, two_hosts_command
 from services.learner.cli import dataset_app, export_command, learner_command
 from services.monitor.cli import monitor_command
 from services.overseer.cli import overseer_command

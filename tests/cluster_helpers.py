@@ -24,8 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.lab import cluster
-from services.lab.credentials import make_secrets
+from services.lab.launcher import cluster
+from services.lab.launcher.credentials import make_secrets
 from zenoh_helpers import RouterThread
 
 LFI = [sys.executable, "-m", "services.cli"]

@@ -35,7 +35,7 @@ from common import keys
 from common.bus import STATE_PRIORITY, declare_alive, open_session, put_latest, put_reliable, put_safety
 from common.codec import decode_metrics, decode_verdict, encode_state, encode_verdict
 from common.driving import Features, Verdict
-from services.lab import cluster
+from services.lab.launcher import cluster
 from test_truck_cluster import BRAKE, CENTRE, CRUISE, TRUCK_TOML, PtyController, truck_learner_args
 from zenoh_helpers import RouterThread, free_port
 

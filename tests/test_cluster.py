@@ -13,7 +13,7 @@ from common.bus import open_session
 from common.codec import decode_metrics, decode_state
 from common.world import WorldSettings
 from factories import log_records
-from services.lab.experiment import run_experiment
+from services.lab.experiments.experiment import run_experiment
 from services.learner.dataset import SegmentStore
 from services.learner.settings import ExperimentSettings, LearnerSettings
 

@@ -15,7 +15,7 @@ import threading
 import time
 from pathlib import Path
 
-from services.lab.credentials import make_secrets
+from services.lab.launcher.credentials import make_secrets
 from zenoh_helpers import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent

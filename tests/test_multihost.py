@@ -13,7 +13,7 @@ from pathlib import Path
 
 from common.bus import ZenohOptions
 from common.credentials import Secrets
-from services.lab.cluster import Cluster
+from services.lab.launcher.cluster import Cluster
 from services.learner.dataset import SegmentStore
 from services.learner.run import format_summary, read_metrics
 from zenoh_helpers import free_port

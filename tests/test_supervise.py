@@ -23,9 +23,9 @@ import pytest
 
 from common.process import EXIT_GAVE_UP
 from factories import log_records
-from services.lab.cluster import Cluster, ServiceDied
-from services.lab.supervise import CrashLoop, Supervisor, is_crash
-from services.lab.up import Planned
+from services.lab.launcher.cluster import Cluster, ServiceDied
+from services.lab.launcher.supervise import CrashLoop, Supervisor, is_crash
+from services.lab.launcher.up import Planned
 from services.learner.dataset import SegmentStore
 from test_up import ours
 from up_process import UpProcess

@@ -4,7 +4,7 @@ cut is stored exactly once. Needs root and `ip netns`; skipped, with the reason,
 
 import pytest
 
-from services.lab.two_hosts import Link, TwoHostSettings, Unavailable, check_machine, run_two_hosts
+from services.lab.proofs.two_hosts import Link, TwoHostSettings, Unavailable, check_machine, run_two_hosts
 
 
 def machine_reason() -> str | None:

@@ -41,7 +41,7 @@ class RouterThread:
     """`services.router.run_router` with the deployed config file, on a free loopback port, in a thread.
 
     Without ``secrets`` it has no security (unit tests of one service); with a run's
-    secrets folder (`services.lab.credentials.make_secrets`) it is a secured router of that run."""
+    secrets folder (`services.lab.launcher.credentials.make_secrets`) it is a secured router of that run."""
 
     def __init__(self, port: int | None = None, secrets: Path | None = None, listen: list[str] | None = None):
         self.secrets, self.listen = secrets, list(listen or [])

@@ -92,7 +92,7 @@ class CleanExpert:
 class ExpertBrake(CleanExpert):
     """Straight ahead, braking when the overseer's expert would (it needs the same privileged
     features, handed over the same way, `watching`): the reference driver that shows what
-    braking alone is worth on a test bank (services/lab/evaluate.py)."""
+    braking alone is worth on a test bank (services/lab/experiments/evaluate.py)."""
 
     def act(self, policy_input: dict) -> np.ndarray:
         action = super().act(policy_input)  # the expert's brake, however `CleanExpert` keeps its state

@@ -4,7 +4,7 @@ resolved settings, `common.settings.dump` of services/learner/settings.py's tree
 printed at the end.
 
 `lfi learner` (services/learner/service.py) and the one-process `lfi experiment`
-(services/lab/experiment.py) write the same files through these functions::
+(services/lab/experiments/experiment.py) write the same files through these functions::
 
     s = ExperimentSettings(run="demo", iterations=3).resolved()
     dump(s, s.run_dir / CONFIG_NAME)

@@ -173,7 +173,7 @@ class ExperimentSettings:
     record_steps: bool = field(default=True, metadata=panel(ADVANCED))
     """Write steps/iter-<i>.npz for each drive and compute the live sub-goal distance (one process only)."""
     bank: TestBank = field(default_factory=TestBank, metadata=only(renamed={"episodes": "bank-episodes", "episode_seconds": "bank-seconds"}) | panel(ADVANCED))
-    """The fixed test bank each version is also scored on after its drive (services/lab/evaluate.py; one process only):
+    """The fixed test bank each version is also scored on after its drive (services/lab/experiments/evaluate.py; one process only):
     its episodes (0: none) and their length; the reference drivers' scores are kept in <runs-dir>/bank-references.json."""
     world: WorldSettings = field(default_factory=WorldSettings, metadata=only("scenario", "traffic", "policy_hz") | panel(WORLD))
     """The highway-env world (its scenario, traffic and step rate as options, the rest in a config file)."""

@@ -1,4 +1,4 @@
-"""A secured router of one run (services/router.py with the secrets of services/lab/credentials.py): each role
+"""A secured router of one run (services/router.py with the secrets of services/lab/launcher/credentials.py): each role
 does its job and no other's; credentials are kept owner-only; links off the host are TLS, checked against
 the run's CA. Real sessions on loopback; the whole attack on a real run is tests/test_outsider.py."""
 
@@ -12,7 +12,7 @@ from common import keys
 from common.bus import BusUnreachable, ZenohOptions, open_session, put_reliable
 from common.credentials import Credentials, CredentialsError, Secrets
 from common.signing import ensure_key_pair
-from services.lab.credentials import make_secrets, write_bundle
+from services.lab.launcher.credentials import make_secrets, write_bundle
 from services.router import secure_config
 from zenoh_helpers import RouterThread, free_port, wait_until
 

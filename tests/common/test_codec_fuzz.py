@@ -1,6 +1,6 @@
 """Fuzzing every decoder: whatever bytes arrive, only `CodecError` escapes, and what is accepted re-encodes.
 
-A short run of `lfi fuzz` (services/lab/fuzz.py, which holds the mutations): the seeds
+A short run of `lfi fuzz` (services/lab/proofs/fuzz.py, which holds the mutations): the seeds
 are the recorded payloads of every kind (tests/data/codec_payloads); each is mutated a
 few thousand times at the byte level (flips, overwrites biased to msgpack type
 markers, truncation, insertion, garbage) and at the structure level (a value anywhere
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.lab.fuzz import KINDS, fuzz_kind, fuzz_signed_weights, load_seeds
+from services.lab.proofs.fuzz import KINDS, fuzz_kind, fuzz_signed_weights, load_seeds
 
 SEEDS = load_seeds(Path(__file__).resolve().parents[1] / "data" / "codec_payloads")
 MUTATIONS_PER_KIND = 2500

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from common import codec
-from services.lab.fuzz import reencode
+from services.lab.proofs.fuzz import reencode
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 PAYLOADS = DATA / "codec_payloads"

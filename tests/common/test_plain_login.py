@@ -16,7 +16,7 @@ import zenoh
 
 from common import codec, keys
 from common.bus import open_session, put_reliable
-from services.lab.credentials import make_secrets
+from services.lab.launcher.credentials import make_secrets
 from zenoh_helpers import RouterThread, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]

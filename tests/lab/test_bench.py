@@ -7,9 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import services.lab.bench
+import services.lab.proofs.bench
 from cli_helpers import assert_help_documents, capture, invoke
-from services.lab.bench import BenchPart, BenchSettings
+from services.lab.proofs.bench import BenchPart, BenchSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -19,7 +19,7 @@ def test_bench_help_documents_every_option():
 
 
 def test_bench_defaults_then_a_file_then_flags(tmp_path: Path, monkeypatch):
-    got = capture(monkeypatch, services.lab.bench, "run_bench")
+    got = capture(monkeypatch, services.lab.proofs.bench, "run_bench")
     assert invoke(["bench"]).exit_code == 0
     config = tmp_path / "bench.toml"
     config.write_text('minutes = 0.5\nparts = ["codec"]\nscenarios = ["highway"]\nthreads = 4\n')
@@ -32,7 +32,7 @@ def test_bench_defaults_then_a_file_then_flags(tmp_path: Path, monkeypatch):
 
 
 def test_bench_refuses_an_unknown_part(monkeypatch):
-    got = capture(monkeypatch, services.lab.bench, "run_bench")
+    got = capture(monkeypatch, services.lab.proofs.bench, "run_bench")
     result = invoke(["bench", "--only", "codecs"])
     assert result.exit_code == 2
     assert "'env', 'stack', 'weights', 'ingest', 'scaling', 'monitor', 'codec', 'train', 'async'" in " ".join(result.output.split())

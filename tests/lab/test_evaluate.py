@@ -12,8 +12,8 @@ from common.bank import TestBank
 from common.metrics import RolloutMetrics
 from common.seeding import BANK_SEED_BASE, EPISODES_PER_ITERATION, MAX_ITERATION_INDEX, MAX_RUN_SEED, bank_seed, demonstration_seed, iteration_seed
 from common.world import WorldSettings
-from services.lab.evaluate import Driver, bank_fields, episode_numbers, pooled, reference_policy, score_bank
-from services.lab.experiment import run_experiment
+from services.lab.experiments.evaluate import Driver, bank_fields, episode_numbers, pooled, reference_policy, score_bank
+from services.lab.experiments.experiment import run_experiment
 from services.learner.run import format_summary
 from services.learner.settings import ExperimentSettings, LearnerSettings
 

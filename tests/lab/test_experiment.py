@@ -13,8 +13,8 @@ from common.oversight import overseer_profile
 from common.settings import build
 from common.world import WorldSettings
 from services.cli import app
-from services.lab.experiment import run_experiment
-from services.lab.recording import load_steps, read_losses
+from services.lab.experiments.experiment import run_experiment
+from services.lab.experiments.recording import load_steps, read_losses
 from services.learner.dataset import SegmentStore
 from services.learner.settings import ExperimentSettings, LearnerSettings
 
@@ -87,7 +87,7 @@ def test_tiny_run_writes_results_and_is_reproducible(tmp_path):
     assert [x["step"] for x in bc_curve] == [4] and [x["step"] for x in round_1] == [3]  # every 25 steps, and the rest
     assert round_1[0]["loss"] == pytest.approx(a[1]["losses"]["loss"])  # the round's mean
     # the fit of the last version to its own labels, read from copies (the run is not written)
-    from services.lab.action_fit import action_fit
+    from services.lab.experiments.action_fit import action_fit
 
     before = sorted(p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file())
     fit = action_fit(run_dir, batches=2, batch_size=8)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from services.lab.cluster import Cluster, ServiceDied
+from services.lab.launcher.cluster import Cluster, ServiceDied
 from zenoh_helpers import RouterThread, free_port
 
 PYTHON = [sys.executable, "-c"]

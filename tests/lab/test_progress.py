@@ -3,7 +3,7 @@
 import io
 
 from common.codec import MetricsMessage, ScheduleMessage, decode_metrics, encode_metrics
-from services.lab.progress import PlainView, RunProgress, clock, headline, iteration_line
+from services.lab.launcher.progress import PlainView, RunProgress, clock, headline, iteration_line
 from services.learner.run import format_summary
 from services.learner.service import iteration_values
 

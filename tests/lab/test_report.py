@@ -10,9 +10,9 @@ import pytest
 from common.driving import DRIVER_EXPERT as E
 from common.driving import DRIVER_POLICY as P
 from common.metrics import RolloutMetrics
-from services.lab.evaluate import episode_numbers, pooled
-from services.lab.report import Measure, build_report, fmt, load_sweep, markdown, write_report
-from services.lab.stats import alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, t_quantile_975, warning_labels
+from services.lab.experiments.evaluate import episode_numbers, pooled
+from services.lab.experiments.report import Measure, build_report, fmt, load_sweep, markdown, write_report
+from services.lab.experiments.stats import alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, t_quantile_975, warning_labels
 
 
 def test_t_quantiles_from_the_table_and_beyond_it():
@@ -178,7 +178,7 @@ def test_the_report_files(sweep, tmp_path):
 
 
 def test_how_a_failure_came_about_from_hand_made_steps():
-    from services.lab.failure_context import failure_contexts
+    from services.lab.experiments.failure_context import failure_contexts
 
     # episode 0: the expert hands back at step 3, danger flagged from step 6, the policy departs at step 8
     # (0.2 s steps, 0.6 s margin left, then -0.1 m: outside); episode 1 ends in time
@@ -205,7 +205,7 @@ def test_how_a_failure_came_about_from_hand_made_steps():
 
 
 def test_the_cost_section_sums_the_cells_timings(tmp_path):
-    from services.lab.report_md import cost
+    from services.lab.experiments.report_md import cost
 
     d = tmp_path / "timed"
     for seed, rate in ((0, 900.0), (1, 1100.0), (2, 1300.0)):
@@ -219,7 +219,7 @@ def test_the_cost_section_sums_the_cells_timings(tmp_path):
 
 
 def test_the_cost_section_says_what_the_cells_trained_on_and_warns_when_shards_differ(tmp_path):
-    from services.lab.report_md import cost
+    from services.lab.experiments.report_md import cost
 
     def cell(d, seed, device, precision, threads):
         _cell(d, f"s{seed}", {"seed": str(seed)}, [dict(_line(0, 100.0), device=device, precision=precision, threads=threads, seed=seed)])
@@ -244,7 +244,7 @@ def test_the_cost_section_says_what_the_cells_trained_on_and_warns_when_shards_d
 def test_the_action_fit_of_known_predictions():
     import torch
 
-    from services.lab.action_fit import fit_terms
+    from services.lab.experiments.action_fit import fit_terms
 
     # labels: steer 0.2, -0.2, 0.2, -0.2 (variance 0.04), brake on one step in four
     label = torch.tensor([[0.2, 1.0], [-0.2, 0.0], [0.2, 0.0], [-0.2, 0.0]])

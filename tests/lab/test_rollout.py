@@ -5,13 +5,13 @@ import json
 
 import pytest
 
-import services.lab.cli
+import services.lab.experiments.cli
 from cli_helpers import assert_help_documents, invoke
 from common.metrics import RolloutMetrics
 from common.oversight import DelaySettings, OverseerSettings, overseer_profile
 from common.world import WorldSettings
 from services.actor.policies import SCRIPTED
-from services.lab.rollout import RolloutSettings, RolloutSweep, ScriptedDriver, rollout
+from services.lab.experiments.rollout import RolloutSettings, RolloutSweep, ScriptedDriver, rollout
 
 
 def run(scenario, policy, delay, minutes, seed=0):
@@ -62,7 +62,7 @@ def captured_rollouts(monkeypatch) -> list:
         got.append(settings)
         return RolloutMetrics(steps=1, sim_time=settings.minutes * 60)
 
-    monkeypatch.setattr(services.lab.cli, "rollout", fake)
+    monkeypatch.setattr(services.lab.experiments.cli, "rollout", fake)
     return got
 
 

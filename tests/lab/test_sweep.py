@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from common.settings import SettingsError
-from services.lab.experiment import run_experiment
-from services.lab.names import experiment_settings, key, label
-from services.lab.recording import load_steps
-from services.lab.sweep import Cell, cell_settings, grid_cells, parse_assignment, parse_axes, parse_shard, prepare_cell, shard
+from services.lab.experiments.experiment import run_experiment
+from services.lab.experiments.names import experiment_settings, key, label
+from services.lab.experiments.recording import load_steps
+from services.lab.experiments.sweep import Cell, cell_settings, grid_cells, parse_assignment, parse_axes, parse_shard, prepare_cell, shard
 from services.learner.run import read_metrics
 
 REPO = Path(__file__).resolve().parents[2]
@@ -200,7 +200,7 @@ def test_a_sweep_killed_mid_cell_skips_finished_cells_and_resumes_the_cut_one_ex
 
 
 def test_a_slurm_array_task_takes_its_shard_from_the_environment():
-    from services.lab.sweep import slurm_shard
+    from services.lab.experiments.sweep import slurm_shard
 
     assert slurm_shard({}) == "0/1"
     assert slurm_shard({"SLURM_ARRAY_TASK_ID": "2", "SLURM_ARRAY_TASK_COUNT": "3"}) == "2/3"

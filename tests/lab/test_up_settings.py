@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from common.oversight import DelaySettings, overseer_profile
 from common.settings import SettingsError, build, dump, leaf_named, leaves
 from services.cli import app
-from services.lab.up import SEED_SPREAD, UpSettings, config_path, learner_settings, plan, write_learner_config
+from services.lab.launcher.up import SEED_SPREAD, UpSettings, config_path, learner_settings, plan, write_learner_config
 from services.learner.settings import ExperimentSettings, LearnerServiceSettings
 
 UP_SH_DEFAULTS = {

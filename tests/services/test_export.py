@@ -18,7 +18,7 @@ from common.driving import COMMAND_NAMES, DRIVER_EXPERT
 from common.world import WorldSettings
 from factories import make_segment, record_offsets
 from services.cli import app
-from services.lab.experiment import run_experiment
+from services.lab.experiments.experiment import run_experiment
 from services.learner.dataset import HEADER, LOG_NAME, MAGIC, SegmentStore
 from services.learner.export import STEP_FEATURES, ExportError, export_run
 from services.learner.learner import LearnerSettings

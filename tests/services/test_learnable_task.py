@@ -138,7 +138,7 @@ def test_the_automatic_steer_weight_is_one_over_the_labels_variance(tmp_path):
 
 
 def reference_run(tmp_path, collect):
-    from services.lab.experiment import run_experiment
+    from services.lab.experiments.experiment import run_experiment
     from services.learner.settings import ExperimentSettings, LearnerSettings
 
     s = ExperimentSettings(

@@ -1,13 +1,13 @@
 """`lfi up` (and `deploy/up.sh`, which calls it): a whole run on this machine, started, watched and stopped.
 
 It starts a Zenoh router, the learner, the overseer, the monitor and N actors as
-processes (`services.lab.cluster.Cluster`, logs in ``runs/<run>/logs/<service>.log``),
-waits until each is on the bus, then follows the run there (`services.lab.progress`):
+processes (`services.lab.launcher.cluster.Cluster`, logs in ``runs/<run>/logs/<service>.log``),
+waits until each is on the bus, then follows the run there (`services.lab.launcher.progress`):
 live on a terminal, one line per phase elsewhere. When the learner has finished it
 stops the rest and prints the per-iteration table (from ``runs/<run>/metrics.jsonl``).
 A service that crashes on the way is restarted, with a line on the terminal (the learner
 with ``--resume``; at most ``--restarts`` times within ``--restart-window``:
-services/lab/supervise.py); one that dies otherwise, or crashes again past that, is named
+services/lab/launcher/supervise.py); one that dies otherwise, or crashes again past that, is named
 with the tail of its log and the run stops with a non-zero status; Ctrl-C or TERM stops
 every process it started.
 
@@ -18,7 +18,7 @@ and their seeds derive from the ids, so hosts neither collide nor drive the same
 worlds. Before anything starts, the run's weights signing key pair is made
 (``runs/<run>/signing/``, `common.signing`: the actors verify the learner's weights
 with its public key, ``--weights-key``) and, unless ``--insecure`` (which says so
-loudly), its secrets (``runs/<run>/secrets/``, `services.lab.credentials`): the router
+loudly), its secrets (``runs/<run>/secrets/``, `services.lab.launcher.credentials`): the router
 enforces them and each service logs in as its own user (``--credentials``). With
 ``--connect``, ``--secrets`` names the bundle the learner's host made for this one
 (`lfi credentials --bundle`), which carries that public key too. Settings are
@@ -60,9 +60,9 @@ from common.settings import ADVANCED, BUS, CONFIG_NAME, RUN, dump, flag, only, p
 from services.learner.settings import ExperimentSettings, LearnerServiceSettings, refuse_on_the_bus
 
 if TYPE_CHECKING:
-    from services.lab.cluster import Cluster
-    from services.lab.progress import PlainView, ProgressFeed, RichView, RunProgress
-    from services.lab.supervise import Supervisor
+    from services.lab.launcher.cluster import Cluster
+    from services.lab.launcher.progress import PlainView, ProgressFeed, RichView, RunProgress
+    from services.lab.launcher.supervise import Supervisor
 
 
 class Viewer(StrEnum):
@@ -305,8 +305,8 @@ def up_command(settings: UpSettings) -> None:
     """
     # Here, not at the top: `lfi --help` stays instant without numpy, zenoh and rich.
     from common.credentials import CredentialsError
-    from services.lab.cluster import Cluster, ServiceDied
-    from services.lab.progress import RunProgress
+    from services.lab.launcher.cluster import Cluster, ServiceDied
+    from services.lab.launcher.progress import RunProgress
 
     s = settings.resolved()
     stopping = False
@@ -353,7 +353,7 @@ def up_command(settings: UpSettings) -> None:
 def bank_scores(s: UpSettings, lines: list[dict]) -> tuple[list[dict], dict[str, dict]]:
     """The run's versions and the reference drivers on the test bank (`--bank-episodes`), after the run; the
     versions' scores are also written beside metrics.jsonl (bank.jsonl)."""
-    from services.lab.evaluate import reference_scores, run_settings, score_versions
+    from services.lab.experiments.evaluate import reference_scores, run_settings, score_versions
 
     bank = s.bank
     say(f"scoring {len(lines)} versions and the reference drivers on the test bank ({bank.episodes} episodes of {bank.episode_seconds:g} s)")
@@ -366,8 +366,8 @@ def bank_scores(s: UpSettings, lines: list[dict]) -> tuple[list[dict], dict[str,
 def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
     """Start the plan, wait for it on the bus, show its progress until the run is over."""
     from common.bus import ZenohOptions
-    from services.lab.progress import PlainView, ProgressFeed, RichView
-    from services.lab.supervise import Supervisor
+    from services.lab.launcher.progress import PlainView, ProgressFeed, RichView
+    from services.lab.launcher.supervise import Supervisor
 
     planned = plan(s)
     prepare_security(s)
@@ -403,7 +403,7 @@ def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
 def prepare_security(s: UpSettings) -> None:
     """Make or complete the run's secrets (here), or check that the bundle holds our actors (--connect); say so loudly if --insecure."""
     from common.credentials import CredentialsError
-    from services.lab.credentials import make_secrets
+    from services.lab.launcher.credentials import make_secrets
     from services.router import warn_insecure
 
     if s.secrets is None and s.connect is not None and not s.insecure:
@@ -431,7 +431,7 @@ def start(c: Cluster, p: Planned) -> None:
 
 def watch(c: Cluster, s: UpSettings, feed: ProgressFeed, view: PlainView | RichView, supervisor: Supervisor) -> None:
     """Until the run is over: the learner finished (or, with --connect, every actor did); a crash is restarted
-    (`services.lab.supervise.Supervisor`), any other death, or a crash loop, raises `ServiceDied`."""
+    (`services.lab.launcher.supervise.Supervisor`), any other death, or a crash loop, raises `ServiceDied`."""
     actors = {f"actor-{i}" for i in range(s.actors)}
     finished: set[str] = set()
     while True:
@@ -455,7 +455,7 @@ def watch(c: Cluster, s: UpSettings, feed: ProgressFeed, view: PlainView | RichV
 def print_results(s: UpSettings, progress: RunProgress) -> None:
     """The per-iteration table: from metrics.jsonl here (each version scored on the test bank, the reference drivers
     under it), or as the other host's learner published it."""
-    from services.lab.evaluate import format_references
+    from services.lab.experiments.evaluate import format_references
     from services.learner.run import format_summary, read_metrics
 
     if s.connect is None:

@@ -13,7 +13,7 @@ failure into a refusal ("malformed message"). Anything else is a bug, counted un
 key made for the run; every mutation that changes a byte must be refused by the
 signature, before anything is decoded. The suite runs a few thousand mutations per kind
 (tests/common/test_codec_fuzz.py); the command and its settings are
-services/lab/fuzz_cli.py, which imports this module only when it runs. The full run::
+services/lab/proofs/fuzz_cli.py, which imports this module only when it runs. The full run::
 
     nice lfi fuzz --mutations 100000 --out fuzz.json
 """
@@ -32,7 +32,7 @@ import numpy as np
 
 from common import codec
 from common.codec import CodecError
-from services.lab.fuzz_cli import SIGNED, FuzzSettings
+from services.lab.proofs.fuzz_cli import SIGNED, FuzzSettings
 
 KINDS = sorted(codec.MAX_MESSAGE_BYTES)
 CATCH_ALL = "malformed message"

@@ -12,8 +12,8 @@ made it and the metrics of its drive. A checkpoint is saved after every training
 round, so `resume` continues a stopped run where it was. For `lfi report`, each drive
 also leaves ``steps/iter-<i>.npz`` (who drove each step, takeovers, failures, the live
 sub-goal distance) and each training round ``losses/v<version>.jsonl`` (its loss curve);
-see `services.lab.recording`. Unless ``bank_episodes`` is 0, each version is then also
-scored on the fixed test bank (`services.lab.evaluate`): the line gains ``bank_*``
+see `services.lab.experiments.recording`. Unless ``bank_episodes`` is 0, each version is then also
+scored on the fixed test bank (`services.lab.experiments.evaluate`): the line gains ``bank_*``
 fields beside its drive's, and the reference drivers' bank scores are kept once per
 world, overseer and bank in ``<runs-dir>/bank-references.json``.
 
@@ -48,8 +48,8 @@ from services.actor.backtracker import Backtracker
 from services.actor.noise import SteeringNoise
 from services.actor.policies import LearnedPolicy, ZeroPolicy
 from services.actor.steering_limit import policy_steering_limit
-from services.lab.evaluate import bank_fields, bank_key, describe_episode, reference_scores, score_bank
-from services.lab.recording import LossLog, StepLog
+from services.lab.experiments.evaluate import bank_fields, bank_key, describe_episode, reference_scores, score_bank
+from services.lab.experiments.recording import LossLog, StepLog
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner
 from services.learner.run import append_metrics, iteration_line, read_metrics, store_frames

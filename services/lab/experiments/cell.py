@@ -1,4 +1,4 @@
-"""One cell of a sweep in a process of its own: ``python -m services.lab.cell runs/<sweep>/<cell>``.
+"""One cell of a sweep in a process of its own: ``python -m services.lab.experiments.cell runs/<sweep>/<cell>``.
 
 `lfi sweep` starts it; it reads the cell's ``cell.json`` (written by the sweep), builds
 the experiment's settings from it and runs, or resumes, the experiment there. It logs
@@ -15,9 +15,9 @@ from pathlib import Path
 
 def run_cell(cell_dir: Path) -> int:
     from common.logs import setup_logging
-    from services.lab.experiment import run_experiment
-    from services.lab.names import experiment_settings
-    from services.lab.sweep import CELL_FILE
+    from services.lab.experiments.experiment import run_experiment
+    from services.lab.experiments.names import experiment_settings
+    from services.lab.experiments.sweep import CELL_FILE
 
     cell = json.loads((cell_dir / CELL_FILE).read_text())
     settings = experiment_settings([tuple(a) for a in cell["assignments"]])
@@ -31,5 +31,5 @@ def run_cell(cell_dir: Path) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) != 2:
-        sys.exit("usage: python -m services.lab.cell runs/<sweep>/<cell>")
+        sys.exit("usage: python -m services.lab.experiments.cell runs/<sweep>/<cell>")
     sys.exit(run_cell(Path(sys.argv[1])))

@@ -51,7 +51,7 @@ from common.policy_kind import PolicyKind
 from common.settings import flag
 from common.world import Scenario
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _free_port() -> int:
@@ -116,7 +116,7 @@ def _secured_bus(c, d: Path, ids: list[str], on_metrics) -> tuple[list[str], Cal
     ``login(user)``, their --credentials option."""
     from common import keys
     from common.bus import ZenohOptions
-    from services.lab.credentials import make_secrets
+    from services.lab.launcher.credentials import make_secrets
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     secrets = make_secrets("bench", d / "secrets", ids)
@@ -133,7 +133,7 @@ def _secured_bus(c, d: Path, ids: list[str], on_metrics) -> tuple[list[str], Cal
 def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = False) -> dict:
     """A real cluster drives one sync iteration; per-actor steps/s and verdict round trips as each actor put them on the bus."""
     from common.codec import CodecError, decode_metrics
-    from services.lab.cluster import Cluster
+    from services.lab.launcher.cluster import Cluster
 
     drives: dict[str, dict] = {}
 
@@ -194,7 +194,7 @@ def async_latency(scenario: str, seconds: float, learner_options: list[str]) -> 
     of async driving that reached every actor's weights by then (common/latency.py), joined from the
     events the services put on their metrics keys."""
     from common.codec import CodecError, decode_metrics
-    from services.lab.cluster import Cluster
+    from services.lab.launcher.cluster import Cluster
 
     events: list[latency.Event] = []
     trained = [0]  # the learner's gradient steps, as its counters last said
@@ -289,7 +289,7 @@ def weight_propagation(actors: int, versions: int = 20, bf16: bool = False) -> d
     signer, key = WeightsSigner.for_run(keys_dir.name, "wbench"), str(public_key_path(keys_dir.name))
     probes = [
         subprocess.Popen(
-            [sys.executable, "-c", f"from services.lab.bench import weight_probe; weight_probe({endpoint!r}, 'wbench', {versions}, {key!r})"],
+            [sys.executable, "-c", f"from services.lab.proofs.bench import weight_probe; weight_probe({endpoint!r}, 'wbench', {versions}, {key!r})"],
             stdout=subprocess.PIPE,
             text=True,
             env=env,
@@ -542,7 +542,7 @@ def run_bench(settings: BenchSettings) -> None:
             rate = env_steps_per_s(scenario)
             results[f"env/{scenario}"] = rate
             typer.echo(f"{scenario} | {rate:.1f}")
-        from services.lab.truck_sim_bench import measure_steps_per_second
+        from services.lab.proofs.truck_sim_bench import measure_steps_per_second
 
         truck = measure_steps_per_second(steps=600)
         results["env/truck-sim"] = truck

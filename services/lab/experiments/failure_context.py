@@ -1,5 +1,5 @@
 """How each failure past the overseer came about, from a drive's steps file
-(`services/lab/recording.py`): the first thing to read when the paper's premise, safe
+(`services/lab/experiments/recording.py`): the first thing to read when the paper's premise, safe
 learning, does not hold.
 
 `failure_contexts(steps)` returns one `FailureContext` per step whose episode ended in a

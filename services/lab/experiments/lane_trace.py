@@ -9,7 +9,7 @@ offset from the commanded lane's centre on follow-lane steps where the driver it
 drove: mean |offset|, its 95th percentile, the share of steps more than 0.5 m off, and
 takeovers. With ``--png`` it draws the traces::
 
-    python -m services.lab.lane_trace runs/ladder/bc-branched --episode 0 --png docs/results/lane/trace.png
+    python -m services.lab.experiments.lane_trace runs/ladder/bc-branched --episode 0 --png docs/results/lane/trace.png
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ class LateExpert:
 
 def trace(s, bank: TestBank, policy, episode: int) -> dict:
     """Drive `policy` on bank episode `episode`; the per-step offset, command and driver, and the summary (`summary`)."""
-    from services.lab.evaluate import score_bank
+    from services.lab.experiments.evaluate import score_bank
 
     steps: list[tuple[float, int, int]] = []
 
@@ -117,7 +117,7 @@ def draw(traces: dict[str, dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from services.lab.evaluate import learned_policy
+    from services.lab.experiments.evaluate import learned_policy
     from services.overseer.expert import Expert
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

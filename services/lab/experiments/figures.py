@@ -1,4 +1,4 @@
-"""The PNG figures of a sweep's report (see services/lab/report.py), drawn headless.
+"""The PNG figures of a sweep's report (see services/lab/experiments/report.py), drawn headless.
 
 Lines are means over seeds and bands their 95 % Student-t intervals. `draw_all` draws
 what the sweep has: the accuracy and data figures always, the last round's loss
@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.ticker import MaxNLocator
 
-from services.lab.report import QUANTITIES, SWEPT_AXES, Report, axis_summary, cell_steps, has_axis, last_round_losses
+from services.lab.experiments.report import QUANTITIES, SWEPT_AXES, Report, axis_summary, cell_steps, has_axis, last_round_losses
 
 DPI = 120
 

@@ -8,7 +8,7 @@ loss in eval mode (no dropout, no augmentation), always computed in fp32 so that
 the training differs. Prints one line per run and the mean ± standard deviation per
 precision::
 
-    python -m services.lab.bc_equivalence --policy subgoal --steps 300 --seeds 0 1 2
+    python -m services.lab.experiments.bc_equivalence --policy subgoal --steps 300 --seeds 0 1 2
 
 Validation batches are drawn once with a fixed generator, so every run is scored on
 the same samples (and the same triplet negatives).
@@ -41,7 +41,7 @@ def collect(directory: Path, minutes: float, seed: int) -> int:
     from common.world import Scenario, WorldSettings
     from services.actor.noise import SteeringNoise
     from services.actor.policies import ZeroPolicy
-    from services.lab.experiment import drive
+    from services.lab.experiments.experiment import drive
     from services.learner.settings import ExperimentSettings
 
     s = ExperimentSettings(seed=seed, world=WorldSettings(scenario=Scenario.racetrack)).resolved()

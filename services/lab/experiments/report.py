@@ -7,13 +7,13 @@ losses/), groups the cells by their axes other than the seed, and writes to
 - ``report.md``: the tables (accuracy, data efficiency, failures past the overseer per
   cell and iteration, the k and delay sweeps where the grid has those axes, the
   sub-goal distance as an early warning), each number a mean over seeds with its 95 %
-  Student-t interval (`services.lab.stats`);
-- the test bank, where the cells scored their versions on it (`services.lab.evaluate`):
+  Student-t interval (`services.lab.experiments.stats`);
+- the test bank, where the cells scored their versions on it (`services.lab.experiments.evaluate`):
   paired differences with 95 % intervals, the last iteration − iteration 0 over seeds, and
   combination A − B per seed and bank episode (distance) and per seed (interventions per
   km), beside the reference drivers' scores on the same bank (``bank-references.json``);
 - ``table.csv``: every (group, iteration, quantity) with n, mean, interval and sd;
-- PNG figures (`services.lab.figures`): accuracy.png, data.png, losses.png, and k.png,
+- PNG figures (`services.lab.experiments.figures`): accuracy.png, data.png, losses.png, and k.png,
   delay.png, warning.png where they apply.
 
 The accuracy measure is the safe-learning one by default (a failure past the overseer
@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.lab.evaluate import read_references
-from services.lab.names import DELAY, SEED, key, label
-from services.lab.recording import load_steps, read_losses
-from services.lab.stats import Interval, alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, warning_labels
-from services.lab.sweep import CELL_FILE
+from services.lab.experiments.evaluate import read_references
+from services.lab.experiments.names import DELAY, SEED, key, label
+from services.lab.experiments.recording import load_steps, read_losses
+from services.lab.experiments.stats import Interval, alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, warning_labels
+from services.lab.experiments.sweep import CELL_FILE
 from services.learner.run import read_metrics
 
 WARNING_HORIZON_S = 1.0
@@ -199,7 +199,7 @@ class BankComparison:
     pairs: list[tuple[str, str, int, Interval, Interval]]
     """(A, B, iteration, A − B of the distance per seed and bank episode, of interventions per km per seed)."""
     references: dict[str, dict[str, dict]]
-    """bank key -> reference driver -> its score (`services.lab.evaluate.score_bank`), {} where none is kept."""
+    """bank key -> reference driver -> its score (`services.lab.experiments.evaluate.score_bank`), {} where none is kept."""
 
 
 def group_cells(cells: list[CellData]) -> dict[str, list[CellData]]:
@@ -359,7 +359,7 @@ def has_axis(report: Report, axis: str) -> bool:
 
 def write_report(report: Report, out: Path) -> list[Path]:
     """report.md, table.csv and the figures; returns the paths written."""
-    from services.lab import figures
+    from services.lab.experiments import figures
 
     out.mkdir(parents=True, exist_ok=True)
     written = [write_csv(report, out / "table.csv")]
@@ -395,6 +395,6 @@ def fmt(iv: Interval, digits: int = 1) -> str:
 
 
 def markdown(report: Report, figures: list[str]) -> str:
-    from services.lab.report_md import sections
+    from services.lab.experiments.report_md import sections
 
     return "\n".join(sections(report, figures)) + "\n"

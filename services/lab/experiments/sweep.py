@@ -2,12 +2,12 @@
 
 A sweep is named, and its grid is given as axes (``--grid policy=branched,subgoal``,
 ``--grid seed=0,1,2``) over any experiment setting, by its `lfi experiment` option name
-or its dotted key (`services.lab.names`), with fixed settings beside it
+or its dotted key (`services.lab.experiments.names`), with fixed settings beside it
 (``--set scenario=highway``). Each cell of the product is one `lfi experiment` run in
 ``runs/<sweep>/<cell>/``, named by its axes' labels (``subgoal-lbb-s0``: policy and
 collection first, the seed last). A cell's ``cell.json`` holds what it was asked to
 be, each setting by its dotted key; the cell runs in its own process (``python -m
-services.lab.cell``), so `--jobs N` runs N side by side, each with cores / N torch
+services.lab.experiments.cell``), so `--jobs N` runs N side by side, each with cores / N torch
 threads. Run the same command again and finished cells (every iteration in
 metrics.jsonl) are skipped, and an interrupted one continues through the experiment's
 own resume, which repeats an interrupted drive or training round exactly.
@@ -37,8 +37,8 @@ from pathlib import Path
 
 from common import keys
 from common.settings import SettingsError, to_tree
-from services.lab.experiment import check_simulated
-from services.lab.names import SEED, experiment_settings, key, label, setting_at
+from services.lab.experiments.experiment import check_simulated
+from services.lab.experiments.names import SEED, experiment_settings, key, label, setting_at
 from services.learner.run import read_metrics
 from services.learner.settings import ExperimentSettings
 
@@ -296,7 +296,7 @@ class SweepRunner:
     def _start(self, cell: Cell, settings: ExperimentSettings, state: str) -> _Running:
         run_dir = settings.run_dir
         with open(run_dir / "experiment.log", "ab") as out:
-            process = subprocess.Popen([sys.executable, "-m", "services.lab.cell", str(run_dir)], stdout=out, stderr=subprocess.STDOUT)
+            process = subprocess.Popen([sys.executable, "-m", "services.lab.experiments.cell", str(run_dir)], stdout=out, stderr=subprocess.STDOUT)
         done = len(read_metrics(run_dir / "metrics.jsonl"))
         how = f"resumed at iteration {done}" if state == "started" else "started"
         self.say(f"{self._prefix()} | {cell.name}: {how} ({settings.iterations} iterations, torch threads {self.threads}, pid {process.pid})")

@@ -1,4 +1,4 @@
-"""The sections of a sweep's report.md (see services/lab/report.py): each a list of
+"""The sections of a sweep's report.md (see services/lab/experiments/report.py): each a list of
 markdown lines, every number a mean over seeds with its 95 % Student-t interval."""
 
 from __future__ import annotations
@@ -6,9 +6,9 @@ from __future__ import annotations
 import math
 import statistics
 
-from services.lab.evaluate import CAUSE_NAMES, Driver
-from services.lab.failure_context import failure_contexts
-from services.lab.report import (
+from services.lab.experiments.evaluate import CAUSE_NAMES, Driver
+from services.lab.experiments.failure_context import failure_contexts
+from services.lab.experiments.report import (
     FALSE_ALARM_RATE,
     INTERVAL,
     QUANTITIES,
@@ -112,7 +112,7 @@ def failures_table(report: Report) -> list[str]:
     out += ["", f"All cells: {total} failures past the overseer.", ""]
     contexts = [(cell.name, i, c) for cell in report.cells for i, steps in enumerate(cell_steps(cell)) for c in failure_contexts(steps)]
     if contexts:
-        out += ["How each came about (services/lab/failure_context.py; the steps file of its drive):", ""]
+        out += ["How each came about (services/lab/experiments/failure_context.py; the steps file of its drive):", ""]
         out += [f"- {name}, iteration {i}: {c.describe()}" for name, i, c in contexts] + [""]
     return out
 
@@ -128,7 +128,7 @@ def bank_section(report: Report) -> list[str]:
     out = [
         "## The test bank",
         "",
-        "Every version scored on the same seeded test episodes (services/lab/evaluate.py; never trained on), under its cell's overseer. "
+        "Every version scored on the same seeded test episodes (services/lab/experiments/evaluate.py; never trained on), under its cell's overseer. "
         f"Differences: {PAIRED}.",
         "",
         f"### {QUANTITIES['bank_distance_m'][0]} (pooled over the bank)",

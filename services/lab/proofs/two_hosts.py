@@ -260,8 +260,8 @@ def run_two_hosts(s: TwoHostSettings, timeout_s: float = 600.0) -> Outcome:
     """The whole run (see the module docstring); `Unavailable` where this machine cannot make it."""
     from common.credentials import Secrets
     from common.signing import ensure_key_pair
-    from services.lab.cluster import Cluster, lfi_command
-    from services.lab.credentials import make_secrets, write_bundle
+    from services.lab.launcher.cluster import Cluster, lfi_command
+    from services.lab.launcher.credentials import make_secrets, write_bundle
     from services.learner.dataset import SegmentStore
 
     check_machine()

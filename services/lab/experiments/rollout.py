@@ -3,7 +3,7 @@
 This is the data side of the paper on its own, with no learning: how often the
 overseer steps in for a given driver and reaction delay, whether anything gets past
 it, and how many labelled frames demo, col and lbb would send to the learner.
-`lfi rollout` (services/lab/cli.py) is its command line: its options are the fields of
+`lfi rollout` (services/lab/experiments/cli.py) is its command line: its options are the fields of
 `RolloutSweep`, one rollout per reaction delay. It composes the actor and the overseer
 in one process, so it lives above both; they are loaded when a rollout drives, so that
 `--help` loads no simulator::

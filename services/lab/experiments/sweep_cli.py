@@ -1,4 +1,4 @@
-"""`lfi sweep` and `lfi report`: a grid of experiments and its statistics (services/lab/sweep.py
+"""`lfi sweep` and `lfi report`: a grid of experiments and its statistics (services/lab/experiments/sweep.py
 and report.py). Heavy modules are imported inside the commands, so `lfi --help` stays instant."""
 
 from __future__ import annotations
@@ -37,8 +37,18 @@ def sweep_command(
     from common.logs import setup_logging
     from common.process import stop_on_signals
     from common.settings import SettingsError
-    from services.lab.sweep import SweepRunner, cell_settings, cell_state, default_threads, grid_cells, parse_assignment, parse_axes, parse_shard, slurm_shard
-    from services.lab.sweep import shard as take_shard
+    from services.lab.experiments.sweep import (
+        SweepRunner,
+        cell_settings,
+        cell_state,
+        default_threads,
+        grid_cells,
+        parse_assignment,
+        parse_axes,
+        parse_shard,
+        slurm_shard,
+    )
+    from services.lab.experiments.sweep import shard as take_shard
 
     setup_logging("sweep", name)
     try:
@@ -70,7 +80,7 @@ def sweep_command(
 
 
 class MetricChoice(str, Enum):
-    """Which time and distance without intervention `lfi report` plots (see services.lab.report.Measure)."""
+    """Which time and distance without intervention `lfi report` plots (see services.lab.experiments.report.Measure)."""
 
     safe = "interventions-and-failures"
     paper = "interventions"
@@ -89,7 +99,7 @@ def report_command(
     from pathlib import Path
 
     from common import keys
-    from services.lab.report import Measure, build_report, load_sweep, write_report
+    from services.lab.experiments.report import Measure, build_report, load_sweep, write_report
 
     sweep_dir = Path(runs_dir) / sweep
     try:

@@ -1,7 +1,7 @@
-"""`lfi experiment` (the paper's protocol in one process, services/lab/experiment.py; its
+"""`lfi experiment` (the paper's protocol in one process, services/lab/experiments/experiment.py; its
 options are `ExperimentSettings`', services/learner/settings.py), `lfi rollout` (the
-data side without learning, services/lab/rollout.py) and `lfi evaluate` (a policy version
-or a reference driver on the fixed test bank, services/lab/evaluate.py): the commands that
+data side without learning, services/lab/experiments/rollout.py) and `lfi evaluate` (a policy version
+or a reference driver on the fixed test bank, services/lab/experiments/evaluate.py): the commands that
 drive the actor, the overseer and the learner together in one process."""
 
 from __future__ import annotations
@@ -14,15 +14,15 @@ from typing import Annotated
 import typer
 
 from common.options import settings_command
-from services.lab.evaluate import Driver, EvaluateSettings
-from services.lab.rollout import RolloutSweep, rollout
+from services.lab.experiments.evaluate import Driver, EvaluateSettings
+from services.lab.experiments.rollout import RolloutSweep, rollout
 from services.learner.settings import ExperimentSettings, resolves
 
 
 def runnable(settings: ExperimentSettings, chosen: frozenset[str]) -> None:
     """Refuse, before anything is created, settings that do not resolve, a device that is not
     here, or what one process cannot drive (the real truck)."""
-    from services.lab.experiment import check_simulated
+    from services.lab.experiments.experiment import check_simulated
 
     resolves(settings, chosen)
     check_simulated(settings.resolved())
@@ -36,7 +36,7 @@ def experiment_command(
     """Run the paper's protocol in one process: BC at iteration 0, then drive under the delayed overseer, collect, retrain."""
     from common.durable import DiskFull
     from common.logs import setup_logging
-    from services.lab.experiment import run_experiment
+    from services.lab.experiments.experiment import run_experiment
     from services.learner.checkpoints import CheckpointError
     from services.learner.dataset import DatasetError
     from services.learner.run import format_summary
@@ -113,8 +113,8 @@ def evaluate_command(
 ):
     """Score a policy version (or a reference driver) on the fixed, seeded test bank under the run's overseer and world."""
     from common.logs import setup_logging
-    from services.lab.evaluate import bank_key, describe_episode, format_score, learned_policy, reference_policy, run_settings, score_bank
-    from services.lab.experiment import check_simulated
+    from services.lab.experiments.evaluate import bank_key, describe_episode, format_score, learned_policy, reference_policy, run_settings, score_bank
+    from services.lab.experiments.experiment import check_simulated
     from services.learner.checkpoints import CheckpointError
 
     setup_logging("evaluate")

@@ -8,7 +8,7 @@ demonstrations' steering noise, labelled with its clean actions) for training an
 episodes of their own, for scoring; trains behaviour cloning; and every `every` steps
 scores the policy on every held-out labelled frame::
 
-    python -m services.lab.ladder --policy branched --minutes 15 --held-out-minutes 5 --steps 2000
+    python -m services.lab.experiments.ladder --policy branched --minutes 15 --held-out-minutes 5 --steps 2000
 
 One line per evaluation: brake balanced accuracy, steering R² on follow-lane frames and
 on lane-change frames, and R² over all. Demonstrations are kept under ``--cache`` by their
@@ -45,7 +45,7 @@ def demonstrations(s: ExperimentSettings, minutes: float, first_seed: int, direc
     """A store of `minutes` of noisy expert demonstrations from episode `first_seed` on (made once per `directory`)."""
     from services.actor.noise import SteeringNoise
     from services.actor.policies import ZeroPolicy
-    from services.lab.experiment import drive
+    from services.lab.experiments.experiment import drive
     from services.learner.learner import Learner
 
     done = directory / "complete"
@@ -162,7 +162,7 @@ def closed_loop(s: ExperimentSettings, learner, episodes: int, references: bool 
     """L2: the cloned policy on the test bank's first `episodes`, printed beside the reference drivers (unless not `references`)."""
     from common.bank import TestBank
     from services.actor.policies import LearnedPolicy
-    from services.lab.evaluate import format_score, reference_scores, score_bank
+    from services.lab.experiments.evaluate import format_score, reference_scores, score_bank
 
     bank = dataclasses.replace(TestBank(), episodes=episodes)
     score = score_bank(s, bank, LearnedPolicy(s.learner.model, learner.weights()))

@@ -1,7 +1,7 @@
-"""`lfi fuzz`'s settings and command; the mutations and the decoders they feed are services/lab/fuzz.py.
+"""`lfi fuzz`'s settings and command; the mutations and the decoders they feed are services/lab/proofs/fuzz.py.
 
 Apart so that `lfi --help` stays instant: this module needs neither numpy nor the codec,
-and the command imports services/lab/fuzz.py only when it runs::
+and the command imports services/lab/proofs/fuzz.py only when it runs::
 
     nice lfi fuzz --mutations 100000 --out fuzz.json
     lfi fuzz --target weights --target signed-weights --mutations 2000
@@ -21,9 +21,9 @@ from common.options import settings_command
 from common.settings import flag
 
 if TYPE_CHECKING:
-    from services.lab.fuzz import Tally
+    from services.lab.proofs.fuzz import Tally
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 SIGNED = "signed-weights"
 """The target that feeds signed weights to the signature check (common/signing.py) rather than a decoder."""
 
@@ -50,7 +50,7 @@ class FuzzSettings:
 
 def check_targets(settings: FuzzSettings, _chosen: frozenset[str]) -> None:
     """Refuse a target that is neither a message kind nor signed-weights (the kinds are the codec's: checked when the command runs)."""
-    from services.lab.fuzz import KINDS
+    from services.lab.proofs.fuzz import KINDS
 
     unknown = sorted(set(settings.targets) - {*KINDS, SIGNED})
     if unknown:
@@ -60,7 +60,7 @@ def check_targets(settings: FuzzSettings, _chosen: frozenset[str]) -> None:
 @settings_command(FuzzSettings, check=check_targets)
 def fuzz_command(settings: FuzzSettings):
     """Feed mutated payloads to every decoder and to the signed-weights check; exit 1 if anything but a designed refusal escapes."""
-    from services.lab.fuzz import run_fuzz
+    from services.lab.proofs.fuzz import run_fuzz
 
     typer.echo(f"{'target':15} {'mutations':>9} {'refused':>9} {'accepted':>9} {'same':>7} {'catch':>5} {'other':>5} {'reenc':>5} {'cross':>5} {'s':>7}")
     tallies = run_fuzz(settings, report=lambda t: typer.echo(_line(t)))

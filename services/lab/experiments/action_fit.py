@@ -8,7 +8,7 @@ can hide a policy that has learned nothing about steering. This reads the run's 
 and latest checkpoint (copies of both: the run is never written), draws unaugmented
 batches with a fixed generator and scores the policy in eval mode::
 
-    python -m services.lab.action_fit runs/mainB/subgoal-lbb-s0 runs/steerw/*/
+    python -m services.lab.experiments.action_fit runs/mainB/subgoal-lbb-s0 runs/steerw/*/
 
 One line per run: its version, brake rate, brake BCE (base rate's BCE), brake accuracy,
 steering MSE, the labels' variance and R².

@@ -1,6 +1,6 @@
 """Supervision for `lfi up`: a service that crashes is started again, a few times, each with a line on the terminal.
 
-`Supervisor` decides and restarts; `services/lab/up.py` hands it each service that ended
+`Supervisor` decides and restarts; `services/lab/launcher/up.py` hands it each service that ended
 before the run did. A crash (killed by a signal, or exit status 1: an uncaught error) is
 restarted with the arguments it was first started with, and the rest of the run carries
 it through: the Zenoh clients reconnect to a restarted router by themselves, a restarted
@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Protocol
 
 from common.process import EXIT_GAVE_UP
-from services.lab.cluster import Cluster, ServiceDied, describe_exit
+from services.lab.launcher.cluster import Cluster, ServiceDied, describe_exit
 from services.monitor.settings import DEFAULT_GRPC_PORT
 
 CRASHED = 1
@@ -38,7 +38,7 @@ RECORDING = "monitor.rrd"
 
 
 class Startable(Protocol):
-    """What the supervisor needs of a planned service (`services.lab.up.Planned`)."""
+    """What the supervisor needs of a planned service (`services.lab.launcher.up.Planned`)."""
 
     @property
     def name(self) -> str: ...
