@@ -12,8 +12,8 @@ failure into a refusal ("malformed message"). Anything else is a bug, counted un
 ``unexpected``. For ``signed-weights``, the seeds are the weights payloads signed with a
 key made for the run; every mutation that changes a byte must be refused by the
 signature, before anything is decoded. The suite runs a few thousand mutations per kind
-(tests/common/test_codec_fuzz.py); the command and its settings are
-services/lab/proofs/fuzz_cli.py, which imports this module only when it runs. The full run::
+(tests/common/test_codec_fuzz.py); the command is services/lab/proofs/fuzz_cli.py, which
+imports this module only when it runs, and its settings services/lab/proofs/fuzz_settings.py. The full run::
 
     nice lfi fuzz --mutations 100000 --out fuzz.json
 """
@@ -32,7 +32,7 @@ import numpy as np
 
 from common import codec
 from common.codec import CodecError
-from services.lab.proofs.fuzz_cli import SIGNED, FuzzSettings
+from services.lab.proofs.fuzz_settings import SIGNED, FuzzSettings
 
 KINDS = sorted(codec.MAX_MESSAGE_BYTES)
 CATCH_ALL = "malformed message"

@@ -1,4 +1,5 @@
-"""`lfi fuzz`'s settings and command; the mutations and the decoders they feed are services/lab/proofs/fuzz.py.
+"""`lfi fuzz`'s command; its settings are services/lab/proofs/fuzz_settings.py, the mutations
+and the decoders they feed services/lab/proofs/fuzz.py.
 
 Apart so that `lfi --help` stays instant: this module needs neither numpy nor the codec,
 and the command imports services/lab/proofs/fuzz.py only when it runs::
@@ -11,41 +12,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
 
 from common.options import settings_command
-from common.settings import flag
+from services.lab.proofs.fuzz_settings import SIGNED, FuzzSettings
 
 if TYPE_CHECKING:
     from services.lab.proofs.fuzz import Tally
-
-ROOT = Path(__file__).resolve().parents[3]
-SIGNED = "signed-weights"
-"""The target that feeds signed weights to the signature check (common/signing.py) rather than a decoder."""
-
-
-@dataclass
-class FuzzSettings:
-    """What `lfi fuzz` feeds, and how much."""
-
-    mutations: int = 100_000
-    """Mutated payloads per target (each message kind's decoder, and signed-weights)."""
-    targets: list[str] = field(default_factory=list, metadata=flag("target"))
-    """Targets to fuzz (repeatable; default all): a message kind of common/codec.py, or signed-weights."""
-    seed: int = 0
-    """Seed of the mutations."""
-    seeds_dir: str = str(ROOT / "tests" / "data" / "codec_payloads")
-    """The recorded payloads mutations start from."""
-    out: str | None = None
-    """Also write the tallies as JSON here."""
-
-    def __post_init__(self):
-        if self.mutations < 1:
-            raise ValueError(f"mutations must be at least 1, got {self.mutations}")
 
 
 def check_targets(settings: FuzzSettings, _chosen: frozenset[str]) -> None:
