@@ -11,7 +11,9 @@ from common.driving import DRIVER_EXPERT as E
 from common.driving import DRIVER_POLICY as P
 from common.metrics import RolloutMetrics
 from services.lab.experiments.evaluate import episode_numbers, pooled
-from services.lab.experiments.report import Measure, build_report, fmt, load_sweep, markdown, write_report
+from services.lab.experiments.report import Measure, build_report, fmt, load_sweep
+from services.lab.experiments.report_files import write_report
+from services.lab.experiments.report_md import markdown
 from services.lab.experiments.stats import alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, t_quantile_975, warning_labels
 
 

@@ -22,12 +22,14 @@ failures are free. Both are computed here from each line's raw counts, so runs w
 before the safe-learning fields existed report the same way::
 
     report = build_report(load_sweep(Path("runs/main")), Measure.SAFE)
-    write_report(report, Path("runs/main/report"))
+    write_report(report, Path("runs/main/report"))  # services/lab/experiments/report_files.py
+
+This module reads and groups; what writes the report imports it, never the other way:
+report_md.py (the markdown), figures.py (the PNGs) and report_files.py (the files).
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from dataclasses import dataclass, field
@@ -354,36 +356,7 @@ def has_axis(report: Report, axis: str) -> bool:
     return any(axis in c.axes for c in report.cells)
 
 
-# -- writing -----------------------------------------------------------------------------
-
-
-def write_report(report: Report, out: Path) -> list[Path]:
-    """report.md, table.csv and the figures; returns the paths written."""
-    from services.lab.experiments import figures
-
-    out.mkdir(parents=True, exist_ok=True)
-    written = [write_csv(report, out / "table.csv")]
-    written += figures.draw_all(report, out)
-    md = out / "report.md"
-    md.write_text(markdown(report, [p.name for p in written if p.suffix == ".png"]))
-    return [md, *written]
-
-
-def write_csv(report: Report, path: Path) -> Path:
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["group", "iteration", "quantity", "measure", "n", "mean", "ci95_low", "ci95_high", "sd", "interval"])
-        for quantity, groups in report.series.items():
-            for g, intervals in groups.items():
-                for i, iv in enumerate(intervals):
-                    w.writerow(
-                        [g, i, quantity, report.measure.value, iv.n, _num(iv.mean), _num(iv.low), _num(iv.high), _num(iv.sd), "student-t 95% over seeds"]
-                    )
-    return path
-
-
-def _num(x: float) -> str:
-    return "" if x is None or math.isnan(x) else f"{x:.6g}"
+# -- formatting ---------------------------------------------------------------------------
 
 
 def fmt(iv: Interval, digits: int = 1) -> str:
@@ -392,9 +365,3 @@ def fmt(iv: Interval, digits: int = 1) -> str:
     if iv.n == 1:
         return f"{iv.mean:.{digits}f} (n=1)"
     return f"{iv.mean:.{digits}f} [{iv.low:.{digits}f}, {iv.high:.{digits}f}]"
-
-
-def markdown(report: Report, figures: list[str]) -> str:
-    from services.lab.experiments.report_md import sections
-
-    return "\n".join(sections(report, figures)) + "\n"

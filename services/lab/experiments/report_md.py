@@ -26,6 +26,11 @@ from services.lab.experiments.report import (
 from services.learner.run import torch_threads
 
 
+def markdown(report: Report, figures: list[str]) -> str:
+    """report.md's text: its sections, with the figures' file names (`figures`) shown where they fit."""
+    return "\n".join(sections(report, figures)) + "\n"
+
+
 def sections(report: Report, figures: list[str]) -> list[str]:
     out = header(report)
     out += accuracy(report)

@@ -99,7 +99,8 @@ def report_command(
     from pathlib import Path
 
     from common import keys
-    from services.lab.experiments.report import Measure, build_report, load_sweep, write_report
+    from services.lab.experiments.report import Measure, build_report, load_sweep
+    from services.lab.experiments.report_files import write_report
 
     sweep_dir = Path(runs_dir) / sweep
     try:
