@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from services.learner.settings import Device, Precision
+from services.learner.device_choices import Device, Precision
 
 log = logging.getLogger(__name__)
 

@@ -34,6 +34,7 @@ from common.oversight import OverseerSettings, overseer_profile
 from common.policy_kind import PolicyKind
 from common.settings import ADVANCED, BUS, HIDDEN, LEARNING, RUN, WORLD, flag, only, panel, without
 from common.world import WorldSettings
+from services.learner.device_choices import Device, Precision
 
 BUS_RUN = "default"
 """The run every service on the bus joins when no --run names one."""
@@ -49,26 +50,6 @@ class NegativeSampling(enum.StrEnum):
     """Not t + k itself: the paper's τ ≠ t + k, read literally."""
     ANY = "any"
     """Any step of the data set, t + k included (uniform)."""
-
-
-class Device(enum.StrEnum):
-    """Where the learner trains (services/learner/device.py)."""
-
-    auto = "auto"
-    """A GPU if torch sees one, else the CPU."""
-    cpu = "cpu"
-    cuda = "cuda"
-    """A GPU; an error without one."""
-
-
-class Precision(enum.StrEnum):
-    """What the forward pass computes in (services/learner/device.py); weights stay float32."""
-
-    auto = "auto"
-    """bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs), else fp32."""
-    fp32 = "fp32"
-    bf16 = "bf16"
-    """bfloat16 autocast."""
 
 
 @dataclass

@@ -31,8 +31,8 @@ from common.segment import Segment
 from services.learner.batches import draw_batch
 from services.learner.dataset import SegmentStore
 from services.learner.device import precision_name, resolve_device, resolve_precision
+from services.learner.device_choices import Device, Precision
 from services.learner.learner import Learner, LearnerSettings
-from services.learner.settings import Device, Precision
 
 ROUNDS = 3
 """Timed rounds per learner; the median is reported."""

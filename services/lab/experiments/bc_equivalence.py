@@ -32,8 +32,8 @@ from common.losses import LOSSES
 from common.policy_kind import PolicyKind
 from services.learner.batches import BatchRecipe, draw_batch
 from services.learner.dataset import SegmentStore
+from services.learner.device_choices import Device, Precision
 from services.learner.learner import Learner, LearnerSettings, canonical_sampler
-from services.learner.settings import Device, Precision
 
 
 def collect(directory: Path, minutes: float, seed: int) -> int:
