@@ -97,7 +97,7 @@ def _highway_open(settings: BackendSettings, seed: int):
 
 
 def _truck_sim_shape(settings: BackendSettings) -> tuple[int, int, float, bool]:
-    from services.actor.truck_sim import TruckSimSettings
+    from services.actor.truck_sim_settings import TruckSimSettings
 
     t = TruckSimSettings()
     return t.frame_stack, t.frame_size, t.policy_hz, settings.realtime

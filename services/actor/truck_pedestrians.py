@@ -17,14 +17,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.driving import TRUCK_CONFRONT, TRUCK_CROSS, TRUCK_PEDESTRIAN
-
-if TYPE_CHECKING:
-    from services.actor.truck_sim import TruckSimSettings
+from services.actor.truck_sim_settings import TruckSimSettings
 
 PEDESTRIAN_RADIUS_M = 0.2
 """A pedestrian's footprint (a circle) for gaps and contact."""

@@ -13,7 +13,8 @@ from common.driving import (
     ActionError,
 )
 from common.oversight import overseer_profile
-from services.actor.truck_sim import TruckSimEnv, TruckSimSettings, truck_sim_vehicle
+from services.actor.truck_sim import TruckSimEnv, truck_sim_vehicle
+from services.actor.truck_sim_settings import TruckSimSettings
 from services.lab.proofs.truck_sim_bench import measure_steps_per_second
 from services.overseer.expert import Expert
 from services.overseer.overseer import Overseer

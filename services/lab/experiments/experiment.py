@@ -103,7 +103,7 @@ def check_simulated(s: ExperimentSettings) -> None:
     if s.backend not in SIMULATED:
         raise ValueError(f"an experiment drives a simulator: backend must be one of {SIMULATED}, not {s.backend!r}")
     if s.backend == "truck-sim":
-        from services.actor.truck_sim import SCENARIOS, TruckSimSettings
+        from services.actor.truck_sim_settings import SCENARIOS, TruckSimSettings
 
         if s.truck_scenario not in SCENARIOS:
             raise ValueError(f"unknown truck scenario {s.truck_scenario!r}; choose one of {SCENARIOS}")

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import time
 
-from services.actor.truck_sim import TruckSimEnv, TruckSimSettings
+from services.actor.truck_sim import TruckSimEnv
+from services.actor.truck_sim_settings import TruckSimSettings
 
 
 def measure_steps_per_second(settings: TruckSimSettings | None = None, steps: int = 300) -> dict:
