@@ -2,8 +2,10 @@
 
 - `lint-imports` keeps pyproject.toml's contracts: the services (actor, learner,
   overseer, monitor, router) import none of each other, the lab and the command line
-  sit above them, common below; and the contract bites (a copy of the tree with one
-  actor → overseer import breaks it).
+  sit above them, common below; inside the lab, the proofs above the launcher above the
+  experiments; no two sibling modules or packages import each other, even inside a
+  function; and the contracts bite (a copy of the tree with one actor → overseer import
+  breaks the first two, one with fuzz.py importing fuzz_cli.py again, a circle, the last).
 - The learner on the bus loads no simulator, and the real truck's actor (`lfi actor
   --backend truck`, up to its bus connection, then its vehicle driving a dry run)
   loads no simulator and no Rerun: `pip install '.[truck]'` is all a truck needs.
@@ -27,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 SIMULATORS = ("highway_env", "gymnasium", "pybullet", "pybullet_data", "pygame")
 VIEWER = ("rerun",)
-CONTRACTS = 3
+CONTRACTS = 5
 
 
 def lint_imports(cwd: Path) -> subprocess.CompletedProcess:
@@ -53,16 +55,36 @@ def test_the_import_contract_holds():
     assert f"Contracts: {CONTRACTS} kept, 0 broken." in p.stdout, p.stdout
 
 
-def test_a_service_importing_another_breaks_the_contract(tmp_path):
+def with_import(tmp_path: Path, module: str, line: str) -> Path:
+    """A copy of the tree whose `module` (a path under the root) ends with one more import `line`."""
     for part in ("common", "services"):
         shutil.copytree(ROOT / part, tmp_path / part, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", tmp_path)
-    with open(tmp_path / "services" / "actor" / "actor.py", "a") as f:
-        f.write("from services.overseer.expert import Expert  # noqa: E402, F401\n")
-    p = lint_imports(tmp_path)
+    with open(tmp_path / module, "a") as f:
+        f.write(line + "  # noqa: E402, F401\n")
+    return tmp_path
+
+
+def test_a_service_importing_another_breaks_the_contract(tmp_path):
+    p = lint_imports(with_import(tmp_path, "services/actor/actor.py", "from services.overseer.expert import Expert"))
     assert p.returncode == 1, p.stdout
     assert f"Contracts: {CONTRACTS - 2} kept, 2 broken." in p.stdout, p.stdout  # the peers and the layers
     assert "services.actor.actor -> services.overseer.expert" in p.stdout
+
+
+def test_an_import_circle_breaks_the_contract(tmp_path):
+    # fuzz_cli.py imports fuzz.py inside its command; fuzz.py importing fuzz_cli.py closes a circle.
+    p = lint_imports(with_import(tmp_path, "services/lab/proofs/fuzz.py", "from services.lab.proofs.fuzz_cli import fuzz_command"))
+    assert p.returncode == 1, p.stdout
+    assert f"Contracts: {CONTRACTS - 1} kept, 1 broken." in p.stdout, p.stdout
+    assert "No cycles are allowed in services.lab.proofs" in p.stdout, p.stdout
+
+
+def test_an_experiment_using_the_launcher_breaks_the_lab_layers(tmp_path):
+    p = lint_imports(with_import(tmp_path, "services/lab/experiments/experiment.py", "from services.lab.launcher.cluster import Cluster"))
+    assert p.returncode == 1, p.stdout
+    assert f"Contracts: {CONTRACTS - 2} kept, 2 broken." in p.stdout, p.stdout  # the lab's layers, and a circle (up.py scores on the bank)
+    assert "services.lab.experiments.experiment -> services.lab.launcher.cluster" in p.stdout, p.stdout
 
 
 def test_the_learner_service_loads_no_simulator():
