@@ -34,6 +34,7 @@ from common.oversight import OverseerSettings, overseer_profile
 from common.policy_kind import PolicyKind
 from common.settings import ADVANCED, BUS, HIDDEN, LEARNING, RUN, WORLD, flag, only, panel, without
 from common.world import WorldSettings
+from services.learner.device_choices import Device, Precision
 
 BUS_RUN = "default"
 """The run every service on the bus joins when no --run names one."""
@@ -49,26 +50,6 @@ class NegativeSampling(enum.StrEnum):
     """Not t + k itself: the paper's τ ≠ t + k, read literally."""
     ANY = "any"
     """Any step of the data set, t + k included (uniform)."""
-
-
-class Device(enum.StrEnum):
-    """Where the learner trains (services/learner/device.py)."""
-
-    auto = "auto"
-    """A GPU if torch sees one, else the CPU."""
-    cpu = "cpu"
-    cuda = "cuda"
-    """A GPU; an error without one."""
-
-
-class Precision(enum.StrEnum):
-    """What the forward pass computes in (services/learner/device.py); weights stay float32."""
-
-    auto = "auto"
-    """bf16 where the device computes it natively (AMX/AVX-512 BF16 CPUs, recent GPUs), else fp32."""
-    fp32 = "fp32"
-    bf16 = "bf16"
-    """bfloat16 autocast."""
 
 
 @dataclass
@@ -173,7 +154,7 @@ class ExperimentSettings:
     record_steps: bool = field(default=True, metadata=panel(ADVANCED))
     """Write steps/iter-<i>.npz for each drive and compute the live sub-goal distance (one process only)."""
     bank: TestBank = field(default_factory=TestBank, metadata=only(renamed={"episodes": "bank-episodes", "episode_seconds": "bank-seconds"}) | panel(ADVANCED))
-    """The fixed test bank each version is also scored on after its drive (services/lab/evaluate.py; one process only):
+    """The fixed test bank each version is also scored on after its drive (services/lab/experiments/evaluate.py; one process only):
     its episodes (0: none) and their length; the reference drivers' scores are kept in <runs-dir>/bank-references.json."""
     world: WorldSettings = field(default_factory=WorldSettings, metadata=only("scenario", "traffic", "policy_hz") | panel(WORLD))
     """The highway-env world (its scenario, traffic and step rate as options, the rest in a config file)."""

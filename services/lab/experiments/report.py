@@ -7,13 +7,13 @@ losses/), groups the cells by their axes other than the seed, and writes to
 - ``report.md``: the tables (accuracy, data efficiency, failures past the overseer per
   cell and iteration, the k and delay sweeps where the grid has those axes, the
   sub-goal distance as an early warning), each number a mean over seeds with its 95 %
-  Student-t interval (`services.lab.stats`);
-- the test bank, where the cells scored their versions on it (`services.lab.evaluate`):
+  Student-t interval (`services.lab.experiments.stats`);
+- the test bank, where the cells scored their versions on it (`services.lab.experiments.evaluate`):
   paired differences with 95 % intervals, the last iteration − iteration 0 over seeds, and
   combination A − B per seed and bank episode (distance) and per seed (interventions per
   km), beside the reference drivers' scores on the same bank (``bank-references.json``);
 - ``table.csv``: every (group, iteration, quantity) with n, mean, interval and sd;
-- PNG figures (`services.lab.figures`): accuracy.png, data.png, losses.png, and k.png,
+- PNG figures (`services.lab.experiments.figures`): accuracy.png, data.png, losses.png, and k.png,
   delay.png, warning.png where they apply.
 
 The accuracy measure is the safe-learning one by default (a failure past the overseer
@@ -22,12 +22,14 @@ failures are free. Both are computed here from each line's raw counts, so runs w
 before the safe-learning fields existed report the same way::
 
     report = build_report(load_sweep(Path("runs/main")), Measure.SAFE)
-    write_report(report, Path("runs/main/report"))
+    write_report(report, Path("runs/main/report"))  # services/lab/experiments/report_files.py
+
+This module reads and groups; what writes the report imports it, never the other way:
+report_md.py (the markdown), figures.py (the PNGs) and report_files.py (the files).
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from dataclasses import dataclass, field
@@ -36,11 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.lab.evaluate import read_references
-from services.lab.names import DELAY, SEED, key, label
-from services.lab.recording import load_steps, read_losses
-from services.lab.stats import Interval, alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, warning_labels
-from services.lab.sweep import CELL_FILE
+from services.lab.experiments.evaluate import read_references
+from services.lab.experiments.names import DELAY, SEED, key, label
+from services.lab.experiments.recording import load_steps, read_losses
+from services.lab.experiments.stats import Interval, alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, warning_labels
+from services.lab.experiments.sweep import CELL_FILE
 from services.learner.run import read_metrics
 
 WARNING_HORIZON_S = 1.0
@@ -199,7 +201,7 @@ class BankComparison:
     pairs: list[tuple[str, str, int, Interval, Interval]]
     """(A, B, iteration, A − B of the distance per seed and bank episode, of interventions per km per seed)."""
     references: dict[str, dict[str, dict]]
-    """bank key -> reference driver -> its score (`services.lab.evaluate.score_bank`), {} where none is kept."""
+    """bank key -> reference driver -> its score (`services.lab.experiments.evaluate.score_bank`), {} where none is kept."""
 
 
 def group_cells(cells: list[CellData]) -> dict[str, list[CellData]]:
@@ -354,36 +356,7 @@ def has_axis(report: Report, axis: str) -> bool:
     return any(axis in c.axes for c in report.cells)
 
 
-# -- writing -----------------------------------------------------------------------------
-
-
-def write_report(report: Report, out: Path) -> list[Path]:
-    """report.md, table.csv and the figures; returns the paths written."""
-    from services.lab import figures
-
-    out.mkdir(parents=True, exist_ok=True)
-    written = [write_csv(report, out / "table.csv")]
-    written += figures.draw_all(report, out)
-    md = out / "report.md"
-    md.write_text(markdown(report, [p.name for p in written if p.suffix == ".png"]))
-    return [md, *written]
-
-
-def write_csv(report: Report, path: Path) -> Path:
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["group", "iteration", "quantity", "measure", "n", "mean", "ci95_low", "ci95_high", "sd", "interval"])
-        for quantity, groups in report.series.items():
-            for g, intervals in groups.items():
-                for i, iv in enumerate(intervals):
-                    w.writerow(
-                        [g, i, quantity, report.measure.value, iv.n, _num(iv.mean), _num(iv.low), _num(iv.high), _num(iv.sd), "student-t 95% over seeds"]
-                    )
-    return path
-
-
-def _num(x: float) -> str:
-    return "" if x is None or math.isnan(x) else f"{x:.6g}"
+# -- formatting ---------------------------------------------------------------------------
 
 
 def fmt(iv: Interval, digits: int = 1) -> str:
@@ -392,9 +365,3 @@ def fmt(iv: Interval, digits: int = 1) -> str:
     if iv.n == 1:
         return f"{iv.mean:.{digits}f} (n=1)"
     return f"{iv.mean:.{digits}f} [{iv.low:.{digits}f}, {iv.high:.{digits}f}]"
-
-
-def markdown(report: Report, figures: list[str]) -> str:
-    from services.lab.report_md import sections
-
-    return "\n".join(sections(report, figures)) + "\n"
