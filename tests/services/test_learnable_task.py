@@ -138,12 +138,13 @@ def test_the_automatic_steer_weight_is_one_over_the_labels_variance(tmp_path):
 
 
 def reference_run(tmp_path, collect):
+    from common.bank import TestBank
     from services.lab.experiments.experiment import run_experiment
     from services.learner.settings import ExperimentSettings, LearnerSettings
 
     s = ExperimentSettings(
         run=collect, runs_dir=str(tmp_path), policy="branched", collect=collect, k=2, iterations=2, minutes_per_iteration=0.2, bc_minutes=0.2, seed=3,
-        learner=LearnerSettings(bc_steps=2, steps_per_iteration=2, batch_size=8, threads=1),
+        learner=LearnerSettings(bc_steps=2, steps_per_iteration=2, batch_size=8, threads=1), bank=TestBank(episodes=0),
     )  # fmt: skip
     lines = run_experiment(s)
     with SegmentStore(tmp_path / collect / "dataset") as store:
