@@ -118,7 +118,7 @@ def test_what_is_no_crash_is_not_restarted_and_the_monitor_keeps_its_recording(t
 
 def test_up_restarts_each_service_killed_during_a_run_and_the_run_completes(tmp_path):
     up = UpProcess(tmp_path, "sup", free_port(), "--actors", "2", "--scenario", "racetrack", "--iterations", "5", "--minutes-per-iteration", "1.0",
-            "--bc-minutes", "0.3", "--bc-steps", "4", "--train-steps", "3", "--restarts", "2")  # fmt: skip
+            "--bc-minutes", "0.3", "--bc-steps", "4", "--train-steps", "3", "--restarts", "2", "--bank-episodes", "0")  # fmt: skip
     run = tmp_path / "sup"
     outages: dict[str, float] = {}
     try:

@@ -51,6 +51,10 @@ def test_up_runs_a_tiny_experiment_to_completion(tmp_path):
         "4",
         "--train-steps",
         "3",
+        "--bank-episodes",
+        "1",
+        "--bank-seconds",
+        "6",
     )
     try:
         out, _ = p.communicate(timeout=300)
@@ -59,6 +63,8 @@ def test_up_runs_a_tiny_experiment_to_completion(tmp_path):
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 0, out[-3000:]
     assert "iter | version" in out and "results:" in out
+    # every version scored on the (here one 6 s) test bank after the run, the reference drivers under the table
+    assert "bank dist m" in out and all(f"reference {d:>12}:" in out for d in ("constant", "expert-brake", "expert"))
     run = tmp_path / "tiny"
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [line["iteration"] for line in lines] == [0, 1] and all(line["actors"] == 2 for line in lines)
@@ -91,7 +97,7 @@ def test_up_runs_a_tiny_experiment_to_completion(tmp_path):
 
 
 def test_term_stops_every_process_it_started(tmp_path):
-    p, port = up(tmp_path, "--actors", "1", "--scenario", "racetrack", "--iterations", "50", "--minutes-per-iteration", "5")
+    p, port = up(tmp_path, "--actors", "1", "--scenario", "racetrack", "--iterations", "50", "--minutes-per-iteration", "5", "--bank-episodes", "0")
     try:
         log = tmp_path / "tiny" / "logs" / "actor-0.log"
         deadline = time.monotonic() + 120

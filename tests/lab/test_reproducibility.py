@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent.parent
 TIMING = {"drive_s", "train_s", "samples_per_s"}
 TINY = ["--scenario", "racetrack", "--iterations", "2", "--minutes-per-iteration", "0.2", "--bc-minutes", "0.2",
         "--bc-steps", "4", "--train-steps", "3", "--batch-size", "8", "--k", "3", "--seed", "5",
-        "--threads", "1", "--precision", "fp32", "--device", "cpu"]  # fmt: skip
+        "--threads", "1", "--precision", "fp32", "--device", "cpu", "--bank-episodes", "0"]  # fmt: skip
 
 
 def experiment(runs_dir: Path, run: str) -> tuple[str, list[dict]]:

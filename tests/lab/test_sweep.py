@@ -216,7 +216,14 @@ def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_who
     env.pop("SDL_VIDEODRIVER", None)
     argv = [sys.executable, "-m", "services.cli", "sweep", "split", "--runs-dir", str(tmp_path), "--threads", "1"]
     argv += ["--grid", "policy=branched,subgoal", "--grid", "seed=0,1"]
-    tiny = {**dict(spec.split("=") for spec in TINY), "iterations": "1", "bc-minutes": "0.1", "minutes_per_iteration": "0.1", "precision": "fp32"}
+    tiny = {
+        **dict(spec.split("=") for spec in TINY),
+        "iterations": "1",
+        "bc-minutes": "0.1",
+        "minutes_per_iteration": "0.1",
+        "precision": "fp32",
+        "bank-episodes": "0",
+    }
     for spec in (f"{k}={v}" for k, v in tiny.items()):
         argv += ["--set", spec]
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}

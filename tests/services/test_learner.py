@@ -149,7 +149,7 @@ def test_the_steering_weight_scales_only_the_steering_term():
     # the first sample's squared steering error is 0.04: 20 times it adds 19 * 0.04; the second's is 0
     assert (weighted - plain).tolist() == pytest.approx([19 * 0.04, 0.0], abs=1e-6)
     with pytest.raises(ValueError, match="steer_weight"):
-        LearnerSettings(steer_weight=0.0)
+        LearnerSettings(steer_weight=-1.0)
 
 
 def train_six_steps(learner, max_s):

@@ -49,7 +49,7 @@ def test_actor_file_then_flags_reach_the_service(tmp_path: Path, monkeypatch):
     (s,) = got
     assert (s.run, s.actor_id, s.seed, s.policy, s.encoder, s.runs_dir) == ("r7", "truck-2", 5, "branched", "resnet", "runs")
     assert (s.vehicle.backend, s.vehicle.truck_scenario, s.vehicle.realtime, s.vehicle.world.lanes) == ("truck-sim", "cross", True, 3)
-    assert s.noise.std == 0.1 and s.noise.kick_size == 0.4
+    assert s.noise.std == 0.1 and s.noise.kick_size == 0.15
     assert s.bus.options().connect == ["tcp/127.0.0.1:2"]
     defaults = ActorServiceSettings()
     assert (defaults.vehicle.backend, defaults.vehicle.world.scenario, defaults.policy, defaults.silence_s) == ("highway", "highway", "subgoal", 0.4)

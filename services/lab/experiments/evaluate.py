@@ -40,13 +40,15 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common.bank import TestBank
-from common.driving import DRIVER_EXPERT
-from common.metrics import RolloutMetrics
 from common.oversight import OverseerSettings
 from common.seeding import bank_seed
 from common.settings import only
+
+if TYPE_CHECKING:  # numpy comes with them: a command line's --help loads none of it
+    from common.metrics import RolloutMetrics
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +164,7 @@ def score_bank(
 
 def score_episode(vehicle, policy, seed: int, seconds: float, overseer_settings: OverseerSettings, limit, on_step=None) -> dict:
     """One bank episode, reset with `seed`, a fresh actor and overseer; its numbers (`episode_numbers`)."""
+    from common.driving import DRIVER_EXPERT
     from services.actor.actor import Actor, LocalOverseerLink
     from services.overseer.overseer import Overseer
 
@@ -218,6 +221,8 @@ def episode_numbers(seed: int | None, m: RolloutMetrics, end_reason: str | None,
 
 def pooled(episodes: list[dict]) -> dict:
     """The bank's episodes as one drive: the counts summed, `common.metrics`' measures and the rates of the sums."""
+    from common.metrics import RolloutMetrics
+
     m = RolloutMetrics(**{k: sum(e[k] for e in episodes) for k in SUMMED}, episodes=len(episodes))
     causes: dict[str, int] = {}
     for e in episodes:
