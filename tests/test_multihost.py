@@ -20,7 +20,7 @@ from zenoh_helpers import free_port
 
 ROOT = Path(__file__).parent.parent
 LFI = [sys.executable, "-m", "services.cli"]
-BUDGET = ["--iterations", "2", "--minutes-per-iteration", "0.2", "--bc-minutes", "0.2", "--bc-steps", "4", "--train-steps", "3", "--bank-episodes", "0"]
+BUDGET = ["--iterations", "2", "--minutes-per-iteration", "0.2", "--bc-minutes", "0.2", "--bc-steps", "4", "--train-steps", "3"]
 
 
 def up(*args: str, **kw) -> subprocess.Popen:

@@ -250,4 +250,6 @@ def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_who
     assert "Trained on cpu in fp32, 1 torch thread (all 4 cells)." in md
     table = (tmp_path / "split" / "report" / "table.csv").read_text().splitlines()
     assert {line.split(",")[0] for line in table[1:]} == {"branched", "subgoal"}
-    assert {line.split(",")[4] for line in table[1:]} == {"2"}  # every number over both tasks' seeds
+    # every number over both tasks' seeds (the test bank's quantities have none: these cells skip the bank)
+    counts = [(line.split(",")[2], line.split(",")[4]) for line in table[1:]]
+    assert {n for q, n in counts if not q.startswith("bank")} == {"2"} and {n for q, n in counts if q.startswith("bank")} <= {"0"}
