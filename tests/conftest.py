@@ -1,5 +1,7 @@
 import os
 
+import common  # noqa: F401  (torch's OpenMP threads wait passively: common/threads.py; before any test imports torch)
+
 # highway-env renders frames through pygame; "dummy" would make them all zeros.
 os.environ.pop("SDL_VIDEODRIVER", None)
 import pytest

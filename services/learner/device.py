@@ -104,16 +104,6 @@ def autocast(device: torch.device, dtype: torch.dtype):
     return torch.autocast(device.type, dtype=dtype)
 
 
-def uses_channels_last(device: torch.device, dtype: torch.dtype) -> bool:
-    """Whether the convolutions run on channels-last tensors.
-
-    Yes on a GPU and under bfloat16, where it is the layout the fast kernels want. Not in
-    fp32 on the CPU: oneDNN's channels-last kernels sum in another order, and fp32 on the
-    CPU is the reference mode that stays bit-identical to earlier versions of the learner.
-    """
-    return device.type == "cuda" or dtype != torch.float32
-
-
 def configure_determinism(device: torch.device) -> None:
     """Deterministic algorithms, as bit-reproducible as the device allows.
 

@@ -20,8 +20,7 @@ one stopped. On a GPU `train` prepares the next batches in a background thread w
 the current one trains (`services.learner.batches`, `prefetch_depth`), with the same
 draws as `step` makes one at a time; on the CPU it draws them in the loop by default.
 It trains on the CPU or a GPU (`device`), in float32 or under bfloat16 autocast
-(`precision`, `services.learner.device`); with ``precision="fp32"`` on the CPU the
-weights are bit-identical to those of earlier versions of this module.
+(`precision`, `services.learner.device`), its convolutions channels-last.
 
 Choice of optimiser settings: the paper fine-tunes a pretrained ResNet-50 with Adam at
 lr 1e-5. Our small encoder starts from scratch, where 1e-5 barely moves it in a few
@@ -53,7 +52,6 @@ from services.learner.device import (
     precision_name,
     resolve_device,
     resolve_precision,
-    uses_channels_last,
 )
 from services.learner.settings import LearnerSettings
 
@@ -76,10 +74,14 @@ class Learner:
         torch.manual_seed(s.seed)
         # Built on the CPU, then moved: the initial weights are the same on every device.
         self.model = build_model(s.model).to(self.device)
-        if uses_channels_last(self.device, self.dtype):
-            # Module.to takes memory_format at run time (it parses its arguments as Tensor.to does); its typed overloads leave it out.
-            self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self.optimizer = adam(self.model.parameters(), s.lr, self.device, self.dtype)
+        # Channels-last convolutions everywhere: the fast kernels' layout on a GPU and under
+        # bfloat16, and in fp32 on the CPU too (oneDNN's channels-last kernels: +10-15 %
+        # samples/s for the small trunk on a CPU without bf16, docs/benchmarks.md; they sum
+        # in another order than the [B, C, H, W] ones did before, so fp32 weights are not
+        # bit-identical to those of versions before this one, only reproducible from here on).
+        # Module.to takes memory_format at run time (it parses its arguments as Tensor.to does); its typed overloads leave it out.
+        self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.optimizer = adam(self.model.parameters(), s.lr)
         self.recipe = BatchRecipe(
             s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda", command_balance=s.command_balance
         )
@@ -275,15 +277,14 @@ def prefetch_depth(prefetch: int | None, device: torch.device) -> int:
     return 2 if device.type == "cuda" else 0
 
 
-def adam(params, lr: float, device: torch.device, dtype: torch.dtype) -> torch.optim.Adam:
-    """Adam as fast as the mode allows: fused (one pass over each tensor) except in fp32 on the CPU.
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam, fused: one pass over each tensor, on every device and in every precision.
 
-    There it runs foreach, one kernel per operation for all tensors, whose sums are
-    bit-identical to the per-tensor loop of earlier versions; fused rounds differently
-    (by ~1e-7), which matters only where bits are compared.
+    On the CPU in fp32 it costs 4 ms a step for the sub-goal model against 14-21 ms for
+    the foreach kernels used before (one kernel per operation over all tensors), which
+    summed bit-identically to the per-tensor loop; fused rounds differently (by ~1e-7),
+    so fp32 weights are reproducible from this version on, not equal to earlier ones.
     """
-    if device.type == "cpu" and dtype == torch.float32:
-        return torch.optim.Adam(params, lr=lr, foreach=True)
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 

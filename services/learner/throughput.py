@@ -12,13 +12,27 @@ ceiling: a GPU faster than it waits for batches)::
 
 A sample is one training example: one observation for the branched policy, three
 (o_t, o_{t+k}, o_r) for the sub-goal policy, as in the learner's own samples/s.
+
+`train_under_load` measures how training holds up beside other work: one fp32 learner
+per policy trains in rounds that alternate between an idle machine and one with `load`
+CPU-bound processes running beside it (paused between rounds, never restarted), and
+reports each side's median and the per-round ratios::
+
+    for row in train_under_load(loads=(1, 2)):
+        print(format_load_row(row))
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +50,9 @@ from services.learner.learner import Learner, LearnerSettings
 
 ROUNDS = 3
 """Timed rounds per learner; the median is reported."""
+LOAD_HEADER = "policy | trunk | threads | OMP_WAIT_POLICY | busy processes | idle samples/s | loaded samples/s | loaded / idle (rounds: min-max)"
+BUSY_LOOP = "import ctypes, signal\nctypes.CDLL(None).prctl(1, signal.SIGKILL, 0, 0, 0)\nwhile True:\n    pass\n"
+"""A CPU-bound process that dies with its parent (prctl PR_SET_PDEATHSIG), so a killed bench leaves none behind."""
 HEADER = "policy | trunk | device | batch | fp32 samples/s | precision | samples/s | ratio | batch assembly alone, samples/s"
 
 
@@ -142,4 +159,77 @@ def format_row(row: dict) -> str:
     return (
         f"{row['policy']} | {row['trunk']} | {row['device']} | {row['batch']} | {row['fp32']:.0f} | "
         f"{row['precision']} | {row['rate']:.0f} | {row['ratio']:.2f} | {row['assembly']:.0f}"
+    )
+
+
+@contextlib.contextmanager
+def busy_processes(n: int) -> Iterator[Callable[[bool], None]]:
+    """`n` busy-loop processes at the bench's own priority, paused; yields ``running(on)`` that resumes or pauses them all."""
+    procs = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(n)]
+
+    def running(on: bool) -> None:
+        for p in procs:
+            os.kill(p.pid, signal.SIGCONT if on else signal.SIGSTOP)
+
+    try:
+        running(False)
+        yield running
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def ratio_spread(idle: list[float], loaded: list[float]) -> dict:
+    """Medians of each side's rounds and the per-round ratios loaded / idle (round i against round i): median, min, max."""
+    ratios = [b / a for a, b in zip(idle, loaded, strict=True)]
+    return {
+        "idle": statistics.median(idle),
+        "loaded": statistics.median(loaded),
+        "ratio": statistics.median(ratios),
+        "ratio_min": min(ratios),
+        "ratio_max": max(ratios),
+    }
+
+
+def under_load(store: SegmentStore, policy: str, load: int, seconds: float, threads: int, rounds: int = ROUNDS, batch_size: int = 64) -> dict:
+    """Samples/s of an fp32 learner (small trunk, CPU) idle and beside `load` busy processes, in alternating rounds of ~`seconds` / 2 / `rounds` each."""
+    settings = LearnerSettings(policy=PolicyKind(policy), batch_size=batch_size, threads=threads, device=Device.cpu, precision=Precision.fp32)
+    learner = Learner(settings, store)
+    _rate(learner, 1)
+    steps = max(1, round(seconds / 2 / rounds / (batch_size / _rate(learner, 1))))
+    idle: list[float] = []
+    loaded: list[float] = []
+    with busy_processes(load) as running:
+        for _ in range(rounds):
+            idle.append(_rate(learner, steps))
+            running(True)
+            time.sleep(0.2)  # the busy processes are on the cores before the round starts
+            try:
+                loaded.append(_rate(learner, steps))
+            finally:
+                running(False)
+    return {"policy": policy, "trunk": "small", "threads": threads, "wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"), "load": load} | ratio_spread(
+        idle, loaded
+    )
+
+
+def train_under_load(loads=(1, 2), seconds: float = 10.0, threads: int = 2, policies=("branched", "subgoal")) -> list[dict]:
+    """One `under_load` row per (policy, number of busy processes), on the CPU, on the same synthetic data set."""
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        store = SegmentStore(Path(d) / "dataset")
+        for i in range(40):
+            store.add(synthetic_segment(i))
+        for policy in policies:
+            for load in loads:
+                rows.append(under_load(store, policy, load, seconds, threads))
+        store.close()
+    return rows
+
+
+def format_load_row(row: dict) -> str:
+    return (
+        f"{row['policy']} | {row['trunk']} | {row['threads']} | {row['wait_policy']} | {row['load']} | {row['idle']:.0f} | {row['loaded']:.0f} | "
+        f"{row['ratio']:.2f} ({row['ratio_min']:.2f}-{row['ratio_max']:.2f})"
     )

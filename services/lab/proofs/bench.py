@@ -511,6 +511,8 @@ class BenchSettings:
     """train: timed training per policy and trunk, s."""
     threads: int = 2
     """train: torch CPU threads."""
+    load: list[int] = field(default_factory=list)
+    """train: also train idle and beside this many busy processes, in alternating rounds (repeatable: --load 1 --load 2)."""
     async_s: float = field(default=120.0, metadata=flag("async-seconds"))
     """async: seconds of async driving measured, from the first version on."""
     publish_every: int | None = None
@@ -599,6 +601,14 @@ def run_bench(settings: BenchSettings) -> None:
         for row in train_throughput(device, seconds, threads=threads):
             results[f"train/{row['policy']}/{row['trunk']}"] = row
             typer.echo(format_row(row))
+        if settings.load:
+            from services.learner.throughput import LOAD_HEADER, format_load_row, train_under_load
+
+            typer.echo("\n(8b) training samples/s idle and beside busy processes (python busy loops, same priority), fp32, alternating rounds")
+            typer.echo(LOAD_HEADER)
+            for row in train_under_load(settings.load, seconds, threads=threads):
+                results[f"train-load/{row['policy']}/{row['load']}"] = row
+                typer.echo(format_load_row(row))
     if "async" in parts:
         options = [*(["--publish-every", str(settings.publish_every)] if settings.publish_every is not None else [])]
         options += ["--publish-interval", str(settings.publish_interval_s)] if settings.publish_interval_s is not None else []
