@@ -31,6 +31,7 @@ import enum
 import json
 import logging
 import queue
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -252,6 +253,51 @@ def latest_publisher(session: zenoh.Session, key: str, *, express: bool = False,
 
 
 # -- liveliness ---------------------------------------------------------------------------
+
+
+class Mailbox:
+    """A bounded queue that a Zenoh callback fills on Zenoh's own thread, setting ``wake`` as each item lands: a loop that
+    serves several queryables and subscribers sleeps on one `threading.Event` until any of them has something (or its
+    timeout passes) rather than polling their channels. Full, the callback blocks that Zenoh thread (back-pressure, as a
+    FIFO channel does). Declare with ``session.declare_queryable(key, mailbox.handler, ...)``; take with `try_recv`::
+
+        wake = threading.Event()
+        box = Mailbox(wake, 64)
+        queryable = session.declare_queryable(key, box.handler, complete=True)
+        while running:
+            wait(wake, 0.25)                      # the loop's only sleep
+            while (query := box.try_recv()) is not None:
+                with query: ...
+    """
+
+    def __init__(self, wake: threading.Event, capacity: int):
+        self.wake = wake
+        self._items: queue.Queue[Any] = queue.Queue(capacity)
+        # indirect=False: called on the Zenoh thread that received it, no hand-off to a Python thread first.
+        self.handler = zenoh.handlers.Callback(self._put, indirect=False)
+
+    def _put(self, item: Any) -> None:
+        self._items.put(item)
+        self.wake.set()
+
+    def put(self, item: Any) -> None:
+        """Queue ``item`` as if it had arrived (a liveliness event, say); wakes the loop."""
+        self._put(item)
+
+    def try_recv(self) -> Any | None:
+        """The oldest item waiting, or None; never blocks."""
+        try:
+            return self._items.get_nowait()
+        except queue.Empty:
+            return None
+
+
+def wait(wake: threading.Event, timeout: float) -> bool:
+    """Sleep until ``wake`` is set or ``timeout`` seconds pass, then clear it; True if it was set. Clear before the
+    caller drains its mailboxes, so an item that lands while they are drained sets it again and the next wait returns at once."""
+    woken = wake.wait(timeout) if timeout > 0 else wake.is_set()
+    wake.clear()
+    return woken
 
 
 def declare_alive(session: zenoh.Session, run: str, role: str, ident: str) -> zenoh.LivelinessToken:

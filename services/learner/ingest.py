@@ -2,8 +2,9 @@
 
 `IngestServer` declares the queryable on ``lfi/<run>/learner/ingest/*`` (each actor
 sends on its own ``ingest/<id>``, the only one the access-control list, common/acl.py,
-lets its user query) with a FIFO channel, so Zenoh's threads only enqueue
-the queries; the learner's loop thread calls `serve_pending` between training steps to
+lets its user query) with a `common.bus.Mailbox`, so Zenoh's threads only enqueue
+the queries (and set the loop's wake event: a waiting `serve_pending` sleeps on it rather
+than polling); the learner's loop thread calls `serve_pending` between training steps to
 hand each payload to the `SegmentStore` (which decodes it once, the validation, writes
 the received bytes as they are and fsyncs before it returns) and only then reply with
 an ack: ``stored`` for a new segment, ``duplicate`` for one already held (a re-send
@@ -33,13 +34,14 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import time
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
 
 from common import keys
+from common.bus import Mailbox, wait
 from common.codec import MAX_MESSAGE_BYTES, CodecError, encode_ack
 from common.durable import DISK_FULL_REPLY, DiskFull
 from common.logs import Throttled
@@ -80,8 +82,9 @@ class IngestCounters:
 class IngestServer:
     """The ``learner/ingest/*`` queryable and the loop-side work of answering it.
 
-    ``capacity`` bounds the queries waiting in the channel (past it, Zenoh's receiving
-    thread blocks: back-pressure on the actors rather than unbounded memory);
+    ``capacity`` bounds the queries waiting in the mailbox (past it, Zenoh's receiving
+    thread blocks: back-pressure on the actors rather than unbounded memory); ``wake``
+    is set as each query lands (the learner's loop shares one with its other queryables);
     ``max_payload`` refuses bigger segments before they are parsed (the store's
     ``admit`` checks their shape, services/learner/admission.py); ``quota``, if given,
     holds each actor to its share.
@@ -95,13 +98,16 @@ class IngestServer:
         capacity: int = 256,
         max_payload: int = MAX_MESSAGE_BYTES["segment"],
         quota: IngestQuota | None = None,
+        wake: threading.Event | None = None,
     ):
         self.run, self.key = run, keys.all_learner_ingest(run)
         self.max_payload, self.quota = max_payload, quota
         self._counters = IngestCounters()
         self._log = Throttled(log)
+        self.wake = wake if wake is not None else threading.Event()
+        self._inbox = Mailbox(self.wake, capacity)
         # complete=True: this one queryable holds the whole answer for its key.
-        self._queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(capacity), complete=True)
+        self._queryable = session.declare_queryable(self.key, self._inbox.handler, complete=True)
         log.info("serving ingest on %s", self.key)
 
     @property
@@ -111,35 +117,34 @@ class IngestServer:
     def serve_pending(self, store: SegmentStore, on_segment: OnSegment | None = None, *, timeout: float = 0.0, max_queries: int | None = None) -> int:
         """Answer the queries waiting now; return how many were handled.
 
-        With ``timeout`` > 0, wait up to that many seconds for a first query if none
-        is waiting. ``max_queries`` caps the work of one call (a training step should
-        not wait behind a burst). An exception from ``on_segment`` propagates; its
-        segment is durable and acked by then, the queries after it stay queued.
+        With ``timeout`` > 0 and none waiting, sleep until ``wake`` is set (a query, or
+        anything else sharing the event) or the timeout passes, once: it may return 0
+        early, for the caller's loop to look at what else woke it. ``max_queries`` caps
+        the work of one call (a training step should not wait behind a burst). An
+        exception from ``on_segment`` propagates; its segment is durable and acked by
+        then, the queries after it stay queued.
         """
-        deadline = time.monotonic() + timeout
-        handled, nap = 0, 0.0005
-        while max_queries is None or handled < max_queries:
-            query = self._queryable.try_recv()
-            if query is None:
-                if handled or time.monotonic() >= deadline:
-                    break
-                # The channel has no timed receive and a blocking recv() cannot be
-                # interrupted by undeclare, so poll, backing off to 10 ms when idle.
-                time.sleep(min(nap, max(deadline - time.monotonic(), 0.0)))
-                nap = min(2 * nap, 0.01)
-                continue
+        query = self._inbox.try_recv()
+        if query is None and timeout > 0:
+            wait(self.wake, timeout)
+            query = self._inbox.try_recv()
+        handled = 0
+        while query is not None:
             handled += 1
             self._counters.received += 1
             with query:  # finalises the query on exit, so the querier stops waiting at once
                 result = self._answer(query, store)
             if result is not None and on_segment is not None:
                 on_segment(*result)
+            if max_queries is not None and handled >= max_queries:
+                break
+            query = self._inbox.try_recv()
         return handled
 
     @classmethod
-    def for_dataset(cls, session: zenoh.Session, run: str, spec: DatasetSpec, quota: IngestQuota) -> IngestServer:
+    def for_dataset(cls, session: zenoh.Session, run: str, spec: DatasetSpec, quota: IngestQuota, wake: threading.Event | None = None) -> IngestServer:
         """The learner's server: payloads capped at the largest segment of the data set's shape, each actor held to ``quota``."""
-        return cls(session, run, max_payload=spec.max_payload_bytes, quota=quota)
+        return cls(session, run, max_payload=spec.max_payload_bytes, quota=quota, wake=wake)
 
     def _answer(self, query: zenoh.Query, store: SegmentStore) -> tuple[Segment, bool] | None:
         try:
@@ -196,11 +201,11 @@ class IngestServer:
     def close(self) -> None:
         """Undeclare the queryable; queries still queued get an error reply so their senders retry at once."""
         with contextlib.suppress(zenoh.ZError):  # the session was closed first
-            while (query := self._queryable.try_recv()) is not None:
+            self._queryable.undeclare()
+        with contextlib.suppress(zenoh.ZError):
+            while (query := self._inbox.try_recv()) is not None:
                 with query:
                     _send(query.reply_err, b"learner is shutting down")
-        with contextlib.suppress(zenoh.ZError):
-            self._queryable.undeclare()
 
     def __enter__(self) -> IngestServer:
         return self

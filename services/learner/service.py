@@ -56,7 +56,7 @@ from collections.abc import Callable
 import zenoh
 
 from common import keys, latency
-from common.bus import declare_alive, put_reliable, watch_alive
+from common.bus import Mailbox, declare_alive, put_reliable, watch_alive
 from common.codec import (
     CodecError,
     ReportMessage,
@@ -83,6 +83,11 @@ from services.learner.run import append_metrics, iteration_line, read_metrics, s
 from services.learner.settings import LearnerServiceSettings
 
 log = logging.getLogger(__name__)
+
+
+IDLE_WAIT_S = 0.25
+"""The longest the loop sleeps waiting for the bus: anything arriving wakes it at once (`common.bus.Mailbox`), so this
+only bounds how soon it sees a deadline pass or the stop flag set (a few wake-ups a second when idle, not a hundred)."""
 
 
 class Stopped(Exception):
@@ -116,12 +121,16 @@ class LearnerService:
             self.learner.restore(self.run_dir / "checkpoints")
         self.stop = threading.Event()
         self._token = declare_alive(session, self.run_name, "learner", "main")
-        self.ingest = IngestServer.for_dataset(session, self.run_name, spec, IngestQuota(self.settings.ingest))
+        self.wake = threading.Event()
+        """Set by every mailbox below as something lands: what the loop sleeps on."""
+        self.ingest = IngestServer.for_dataset(session, self.run_name, spec, IngestQuota(self.settings.ingest), wake=self.wake)
         self._weights_key, self._schedule_key = keys.learner_weights(self.run_name), keys.learner_schedule(self.run_name)
-        self._weights_q = session.declare_queryable(self._weights_key, zenoh.handlers.FifoChannel(64), complete=True)
-        self._schedule_q = session.declare_queryable(self._schedule_key, zenoh.handlers.FifoChannel(64), complete=True)
-        self._report_q = session.declare_queryable(keys.all_learner_reports(self.run_name), zenoh.handlers.FifoChannel(64), complete=True)
-        self._alive = watch_alive(session, self.run_name)
+        self._weights_box, self._schedule_box, self._report_box = (Mailbox(self.wake, 64) for _ in range(3))
+        self._alive_box = Mailbox(self.wake, 1024)
+        self._weights_q = session.declare_queryable(self._weights_key, self._weights_box.handler, complete=True)
+        self._schedule_q = session.declare_queryable(self._schedule_key, self._schedule_box.handler, complete=True)
+        self._report_q = session.declare_queryable(keys.all_learner_reports(self.run_name), self._report_box.handler, complete=True)
+        self._alive = watch_alive(session, self.run_name, self._alive_box.put)
         self.actors: set[str] = set()
         self.reports: list[ReportMessage] = []
         self.weights_bytes: bytes | None = None
@@ -136,14 +145,15 @@ class LearnerService:
 
     # -- the bus ------------------------------------------------------------------------
     def pump(self, timeout: float = 0.0) -> None:
-        """Answer everything waiting: segments, weight and schedule queries, reports, liveliness."""
-        self.ingest.serve_pending(self.store, self._on_segment, timeout=timeout)
-        _answer_latest(self._weights_q, self.weights_bytes)
-        _answer_latest(self._schedule_q, self.schedule_bytes)
-        while (query := self._report_q.try_recv()) is not None:
+        """Answer everything waiting: segments, weight and schedule queries, reports, liveliness. With ``timeout``,
+        and nothing waiting, first sleep until something arrives (the shared wake event) or the timeout passes."""
+        self.ingest.serve_pending(self.store, self._on_segment, timeout=timeout)  # the one sleep: on self.wake
+        _answer_latest(self._weights_box, self.weights_bytes)
+        _answer_latest(self._schedule_box, self.schedule_bytes)
+        while (query := self._report_box.try_recv()) is not None:
             with query:
                 self._answer_report(query)
-        for event in self._alive.poll():
+        while (event := self._alive_box.try_recv()) is not None:
             if event.role != "actor":
                 continue
             if event.alive and event.ident not in self.actors:
@@ -228,7 +238,7 @@ class LearnerService:
             self.publish_schedule(len(lines), "done", self.learner.version, 0.0, self.s.collect)
             linger = time.monotonic() + 2.0  # let the actors hear "done"
             while time.monotonic() < linger:
-                self.pump(timeout=0.05)
+                self.pump(timeout=min(IDLE_WAIT_S, max(linger - time.monotonic(), 0.0)))
             return lines
         except Stopped:
             log.info("stopping")
@@ -260,7 +270,7 @@ class LearnerService:
         # (not after the first reports, while the first takeovers wait), the (r + 1)-th once r lines are written.
         first, rounds, most = len(lines), 0, self.s.iterations - len(lines) - 1
         while len(lines) < self.s.iterations:
-            self.pump(timeout=0.01)
+            self.pump(timeout=0.0 if rounds < min(len(lines) - first + 1, most) else IDLE_WAIT_S)  # sleeps only with no round to train
             if self.reports:
                 version = self.learner.version
                 reports, self.reports = self.reports, []
@@ -288,7 +298,7 @@ class LearnerService:
         deadline, attempt = time.monotonic() + timeout_s, 1
         said = time.monotonic()
         while True:
-            self.pump(timeout=0.05)
+            self.pump(timeout=IDLE_WAIT_S)
             for report in self.reports:
                 if (report.iteration, report.phase) == (iteration, phase):
                     got[report.actor_id] = report
@@ -354,7 +364,7 @@ class LearnerService:
 
     def until_room(self, what: str, write: Callable[..., object], *args) -> None:
         """`until_room` with this service's wait, answering the bus while it waits."""
-        until_room(what, write, *args, wait_s=self.settings.disk_full_wait_s, pump=lambda: self.pump(timeout=0.05))
+        until_room(what, write, *args, wait_s=self.settings.disk_full_wait_s, pump=lambda: self.pump(timeout=IDLE_WAIT_S))
 
     def close(self) -> None:
         self.ingest.close()
@@ -368,7 +378,7 @@ class LearnerService:
     def _wait_for_actors(self) -> None:
         said = 0.0
         while len(self.actors) < self.settings.min_actors:
-            self.pump(timeout=0.05)
+            self.pump(timeout=IDLE_WAIT_S)
             if time.monotonic() - said > 5.0:
                 log.info("waiting for %d actor(s) (have %d)", self.settings.min_actors, len(self.actors))
                 said = time.monotonic()
@@ -430,9 +440,9 @@ def until_room(what: str, write: Callable[..., object], *args, wait_s: float, pu
         return
 
 
-def _answer_latest(queryable, data: bytes | None) -> None:
+def _answer_latest(box: Mailbox, data: bytes | None) -> None:
     """Answer every waiting query with the latest published message, or say there is none yet."""
-    while (query := queryable.try_recv()) is not None:
+    while (query := box.try_recv()) is not None:
         with query:
             if data is None:
                 query.reply_err(b"nothing published yet")

@@ -211,6 +211,29 @@ def test_pub_sub_round_trip_through_the_router(two_clients):
     sub.undeclare()
 
 
+def test_a_mailbox_wakes_its_loop_when_a_query_lands_and_holds_the_query_for_a_later_reply(two_clients):
+    a, b = two_clients
+    key = keys.learner_weights(RUN)
+    wake = threading.Event()
+    box = bus.Mailbox(wake, 4)
+    queryable = b.declare_queryable(key, box.handler, complete=True)
+    try:
+        assert bus.wait(wake, 0.2) is False and box.try_recv() is None  # nothing came: it slept its timeout
+        assert wait_until(lambda: a.declare_querier(key).matching_status.matching, timeout=5)
+        replies: list[bytes] = []
+        asker = threading.Thread(target=lambda: replies.extend(r.ok.payload.to_bytes() for r in a.get(key, payload=b"q", timeout=10)))
+        asker.start()
+        assert bus.wait(wake, 30) is True  # woken by the query, not by the timeout
+        query = box.try_recv()
+        assert query is not None and box.try_recv() is None and not wake.is_set()
+        with query:  # answered after the callback returned: the mailbox kept it open
+            query.reply(key, b"answer:" + query.payload.to_bytes())
+        asker.join(10)
+        assert replies == [b"answer:q"]
+    finally:
+        queryable.undeclare()
+
+
 def test_query_round_trip_through_the_router(two_clients):
     a, b = two_clients
     key = keys.learner_weights(RUN)
