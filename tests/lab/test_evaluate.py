@@ -139,3 +139,15 @@ def test_bank_settings_are_options_of_the_experiment():
     assert s.bank.episodes == 0
     with pytest.raises(ValueError):
         TestBank(episodes=-1)
+
+
+def test_a_reference_driver_scored_in_a_second_process_scores_as_it_does_here(scores, tmp_path):
+    """`lfi up` scores the reference drivers in `lfi evaluate` processes beside its own: the same numbers,
+    and a driver whose process fails is left out for the caller to score itself."""
+    from common.settings import CONFIG_NAME, dump
+    from services.lab.launcher.up import score_references_apart
+
+    dump(ExperimentSettings(), tmp_path / CONFIG_NAME)
+    apart = score_references_apart(tmp_path, SHORT, ["constant"])
+    assert apart == {"constant": scores[Driver.constant][0]}
+    assert score_references_apart(tmp_path / "no-such-run", SHORT, ["constant"]) == {}

@@ -285,18 +285,38 @@ def reference_scores(s, bank: TestBank, runs_dir: Path, say: Callable[[str], Non
     """Every reference driver's score on the bank for run `s`'s world and overseer: kept in
     ``runs_dir/bank-references.json``, or scored now (once for all the processes sharing the folder) and kept."""
     key = bank_key(s, bank)
-    path = runs_dir / REFERENCE_FILE
     with _locked(runs_dir / (REFERENCE_FILE + ".lock")):
-        cache = read_references(runs_dir)
-        entry = cache.setdefault(key, {"settings": {"world": s.world_name, "bank": dataclasses.asdict(bank)}, "drivers": {}})
-        missing = [d for d in Driver if d.value not in entry["drivers"]]
+        missing = missing_references(s, bank, runs_dir)
+        scores = {}
         for driver in missing:
             say(f"bank {key}: scoring the reference driver {driver} on {bank.episodes} episodes of {bank.episode_seconds:g} s")
-            entry["drivers"][driver.value] = score_bank(s, bank, reference_policy(driver, s.overseer))
-        if missing:
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(cache, indent=1, sort_keys=True) + "\n")
-            os.replace(tmp, path)
+            scores[driver.value] = score_bank(s, bank, reference_policy(driver, s.overseer))
+        return _keep(s, bank, runs_dir, scores)
+
+
+def missing_references(s, bank: TestBank, runs_dir: Path) -> list[Driver]:
+    """The reference drivers whose scores on this bank (for run `s`) are not kept in `runs_dir` yet."""
+    kept = read_references(runs_dir).get(bank_key(s, bank), {}).get("drivers", {})
+    return [d for d in Driver if d.value not in kept]
+
+
+def keep_references(s, bank: TestBank, runs_dir: Path, scores: dict[str, dict]) -> dict[str, dict]:
+    """Add reference drivers' scores (driver name -> `score_bank`'s result, scored elsewhere) to the kept ones; returns all kept."""
+    with _locked(runs_dir / (REFERENCE_FILE + ".lock")):
+        return _keep(s, bank, runs_dir, scores)
+
+
+def _keep(s, bank: TestBank, runs_dir: Path, scores: dict[str, dict]) -> dict[str, dict]:
+    """`keep_references` with the lock held."""
+    path = runs_dir / REFERENCE_FILE
+    cache = read_references(runs_dir)
+    entry = cache.setdefault(bank_key(s, bank), {"settings": {"world": s.world_name, "bank": dataclasses.asdict(bank)}, "drivers": {}})
+    new = {driver: score for driver, score in scores.items() if driver not in entry["drivers"]}
+    if new:
+        entry["drivers"].update(new)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(cache, indent=1, sort_keys=True) + "\n")
+        os.replace(tmp, path)
     return entry["drivers"]
 
 

@@ -352,15 +352,47 @@ def up_command(settings: UpSettings) -> None:
 
 def bank_scores(s: UpSettings, lines: list[dict]) -> tuple[list[dict], dict[str, dict]]:
     """The run's versions and the reference drivers on the test bank (`--bank-episodes`), after the run; the
-    versions' scores are also written beside metrics.jsonl (bank.jsonl)."""
-    from services.lab.experiments.evaluate import reference_scores, run_settings, score_versions
+    versions' scores are also written beside metrics.jsonl (bank.jsonl).
 
-    bank = s.bank
+    Both cores are free once the run has stopped: the reference drivers not kept yet score in
+    a child process (`lfi evaluate --driver … --json`, one after the other) while this one
+    scores the versions, so the wait is about the longer of the two, not their sum."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from services.lab.experiments.evaluate import keep_references, missing_references, reference_scores, run_settings, score_versions
+
+    bank, runs_dir, run = s.bank, Path(s.experiment.runs_dir), run_settings(s.run_dir)
     say(f"scoring {len(lines)} versions and the reference drivers on the test bank ({bank.episodes} episodes of {bank.episode_seconds:g} s)")
-    scored = score_versions(s.run_dir, bank, lines, say=say)
-    references = reference_scores(run_settings(s.run_dir), bank, Path(s.experiment.runs_dir), say=say)
+    missing = missing_references(run, bank, runs_dir)
+    with ThreadPoolExecutor(1) as pool:
+        apart = pool.submit(score_references_apart, s.run_dir, bank, [str(d) for d in missing])
+        scored = score_versions(s.run_dir, bank, lines, say=say)
+        keep_references(run, bank, runs_dir, apart.result())
+    references = reference_scores(run, bank, runs_dir, say=say)  # scores here any a child could not
     (s.run_dir / "bank.jsonl").write_text("".join(json.dumps(line) + "\n" for line in scored))
     return scored, references
+
+
+def score_references_apart(run_dir: Path, bank: TestBank, drivers: list[str]) -> dict[str, dict]:
+    """Each reference driver in `drivers` scored on `bank` for the run in `run_dir` by its own `lfi evaluate` process:
+    driver -> {"episodes", "pooled"} (JSON on the child's stdout); a driver whose process failed is left out, with a line saying why."""
+    import subprocess
+
+    from services.lab.launcher.cluster import child_environment, lfi_command
+
+    scores = {}
+    for driver in drivers:
+        say(f"scoring the reference driver {driver} on the test bank (in a second process)")
+        command = [*lfi_command(), "evaluate", str(run_dir), "--driver", driver, "--json"]
+        command += ["--episodes", str(bank.episodes), "--episode-seconds", str(bank.episode_seconds)]
+        done = subprocess.run(command, capture_output=True, text=True, env=child_environment(), check=False)
+        try:
+            out = json.loads(done.stdout.strip().splitlines()[-1])
+            scores[driver] = {"episodes": out["episodes"], "pooled": out["pooled"]}
+        except (IndexError, ValueError, KeyError):
+            tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+            say(f"the reference driver {driver}: its process failed (exit {done.returncode}: {tail}); scoring it here")
+    return scores
 
 
 def follow(c: Cluster, s: UpSettings, progress: RunProgress) -> None:
