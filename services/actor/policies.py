@@ -8,12 +8,18 @@ the `Policy` shape the actor expects: a `version` and `act(observation)`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import logging
-from typing import cast
+import threading
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from common.models import Policy
+    from common.weights import NamedTensors
 
 log = logging.getLogger(__name__)
 
@@ -110,12 +116,15 @@ PROBE_SPEEDS = (0.0, 15.0, 30.0)
 class LearnedPolicy:
     """A trained network driving: weights arrive as named tensors and are swapped in whole.
 
-    `update(payload)` validates the whole payload against the model before it touches a
-    single parameter (`common.weights.check_named_tensors`), copies it into the model's
-    parameters in place, then runs the network on probe inputs (black, white and noise
-    frames, every command, a few speeds): weights whose output there is not finite are
-    refused and the values of the version driving copied back. So a bad set of weights
-    is refused and the car keeps driving with the version it had. The checked tensors of
+    `update(payload)` is `take(try_out(payload))`. `try_out` validates the whole payload
+    against the model (`common.weights.check_named_tensors`), copies it into a spare copy
+    of the network and runs that on probe inputs (black, white and noise frames, every
+    command, a few speeds), touching nothing of the model driving, so any thread may call
+    it (the weight subscriber's, off the control loop); `take`, on the loop, refuses
+    weights whose probe output was not finite and otherwise copies the checked values into
+    the model's parameters in place (the values the probe ran on, so the same outputs).
+    So a bad set of weights is refused and the car keeps driving with the version it had,
+    its parameters never touched. The checked tensors of
     the version driving and of the one before it are kept (views of the bytes they
     arrived in) to put back.
 
@@ -149,6 +158,9 @@ class LearnedPolicy:
         """Versions refused while they drove (their action was not one a vehicle may take)."""
         self.on_refused = None
         """Called with the reason when a driving version is refused (`Vehicle.fault`: a real truck brakes)."""
+        self._spare: Policy | None = None
+        """The network's spare copy that `try_out` probes weights on (made at the first call)."""
+        self._spare_lock = threading.Lock()
         self._driving = NamedTensors.copy_of(self.model, self.version)
         """The version driving and its values: what the model is put back to when a new version fails the probe."""
         self._previous: NamedTensors | None = None
@@ -178,15 +190,29 @@ class LearnedPolicy:
 
         `WeightsError`, with the model as it was, if the payload does not fit the model or
         the network's outputs on the probe inputs are not finite."""
-        from common.weights import WeightsError, check_named_tensors
+        return self.take(self.try_out(payload))
 
-        weights = check_named_tensors(self.model, payload)
-        weights.load_into(self.model)
-        problem = probe_problem(self.model)
-        if problem is not None:
-            self._driving.load_into(self.model)
+    def try_out(self, payload: dict) -> TriedWeights:
+        """Check ``payload`` against the model and run it on the probe inputs in the spare copy of the network; any
+        thread (the model driving is not touched). `WeightsError` if it does not fit the model."""
+        from common.weights import check_named_tensors
+
+        with self._spare_lock:  # the subscriber's thread and a fetch at start-up may both try weights
+            spare = self._spare = self._spare or copy.deepcopy(self.model)  # the same architecture and eval mode; values replaced next
+            weights = check_named_tensors(spare, payload)
+            weights.load_into(spare)
+            return TriedWeights(weights, probe_problem(spare))
+
+    def take(self, tried: TriedWeights) -> int:
+        """Drive on weights `try_out` passed (copied into the model's own parameters, in place) and return their
+        version; `WeightsError`, with the model as it was, if their probe outputs were not finite."""
+        from common.weights import WeightsError
+
+        weights = tried.weights
+        if tried.problem is not None:
             self.refused_up_to = max(self.refused_up_to, weights.version)
-            raise WeightsError(f"version {weights.version}: {problem}")
+            raise WeightsError(f"version {weights.version}: {tried.problem}")
+        weights.load_into(self.model)
         self.version, self._driving, self._previous = weights.version, weights, self._driving
         return self.version
 
@@ -225,6 +251,14 @@ class LearnedPolicy:
         log.error("weights version %d made the policy's action unusable (%s): braked this step, refused the version; %s", bad, problem, now)
         if self.on_refused is not None:
             self.on_refused(f"weights version {bad} refused while driving: {problem}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TriedWeights:
+    """Weights `LearnedPolicy.try_out` checked and probed: their values, and why their probe outputs were not finite (None if they were)."""
+
+    weights: NamedTensors
+    problem: str | None
 
 
 def probe_problem(model) -> str | None:

@@ -383,10 +383,10 @@ class ActorService:
         self.stop = threading.Event()
         self.link = BusOverseerLink(session, s.run, s.actor_id, self.stop, s.link, realtime=self.info.realtime)
         key = Path(s.weights_key) if s.weights_key else public_key_path(Path(s.runs_dir) / s.run)
-        self.weights = WeightSubscriber(session, s.run, s.policy, key_path=key, max_version_jump=s.max_version_jump)
+        self.policy = LearnedPolicy(self.model_settings)
+        self.weights = WeightSubscriber(session, s.run, s.policy, key_path=key, max_version_jump=s.max_version_jump, policy=self.policy)
         self.schedule = ScheduleFollower(session, s.run)
         self.shipper = SegmentShipper(session, s.run, spool, actor_id=s.actor_id)
-        self.policy = LearnedPolicy(self.model_settings)
         self._reports: dict[tuple[int, str], ReportMessage] = {}
         self.telemetry = Telemetry(session, s.run, s.actor_id, s.camera_every_s)
         self.vehicle = None

@@ -3,10 +3,13 @@
 `WeightSubscriber` keeps the newest payload that arrived on ``learner/weights`` (a ring
 of one: only the newest matters) and asks the learner's queryable for the latest at
 start. Its own thread opens each newest arrival off the actor's loop: checks the
-signature over every byte and decodes the message (views of the received bytes, no
-copy), and leaves the result, or why it was refused, pending. The actor's loop calls
-`update(policy)` between steps, never inside one, which takes what is pending and
-refuses it, in this order:
+signature over every byte, decodes the message (views of the received bytes, no
+copy) and, given the ``policy`` it feeds, checks the tensors and runs them on the probe
+inputs in the policy's spare network (`LearnedPolicy.try_out`), and leaves the result,
+or why it was refused, pending. The actor's loop calls `update(policy)` between steps,
+never inside one, which takes what is pending (all that is left on the loop is a copy of
+the checked values into the model, about a millisecond for 6.5 MB) and refuses it,
+in this order:
 
 1. not signed by the run's key (`common.signing`): forged, unsigned, or changed by as
    much as one bit; checked before a byte of it is decoded;
@@ -28,7 +31,7 @@ drives on with the version it had. The public key is read from ``key_path`` when
 first weights arrive and held from then on, so an actor may start before the learner
 has made the run's key::
 
-    sub = WeightSubscriber(session, run, "subgoal", key_path=public_key_path(run_dir))
+    sub = WeightSubscriber(session, run, "subgoal", key_path=public_key_path(run_dir), policy=policy)
     sub.fetch_latest()
     while driving:
         sub.update(policy)         # between steps
@@ -40,6 +43,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 from typing import NamedTuple, cast
@@ -51,7 +55,7 @@ from common.codec import CodecError, WeightsMessage, decode_weights
 from common.logs import Throttled
 from common.signing import SignatureError, SigningKeyError, WeightsVerifier
 from common.weights import WeightsError
-from services.actor.policies import LearnedPolicy
+from services.actor.policies import LearnedPolicy, TriedWeights
 
 log = logging.getLogger(__name__)
 
@@ -68,10 +72,27 @@ class Refused(NamedTuple):
     why: str
 
 
+class Opened(NamedTuple):
+    """Weights the opener thread verified and decoded, and what trying them on the policy's spare network gave (None:
+    not tried there, the loop tries them)."""
+
+    message: WeightsMessage
+    tried: TriedWeights | WeightsError | None
+
+
 class WeightSubscriber:
     """See the module docstring."""
 
-    def __init__(self, session: zenoh.Session, run: str, policy_kind: str, *, key_path: str | os.PathLike, max_version_jump: int = DEFAULT_MAX_VERSION_JUMP):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        policy_kind: str,
+        *,
+        key_path: str | os.PathLike,
+        max_version_jump: int = DEFAULT_MAX_VERSION_JUMP,
+        policy: LearnedPolicy | None = None,
+    ):
         if max_version_jump < 1:
             raise ValueError(f"max_version_jump must be at least 1, got {max_version_jump}")
         self.session, self.run, self.key, self.policy_kind = session, run, keys.learner_weights(run), policy_kind
@@ -81,8 +102,16 @@ class WeightSubscriber:
         self._arrived = threading.Condition(self._lock)
         self._arrival: zenoh.ZBytes | None = None
         """The newest payload heard, not yet opened."""
-        self._pending: WeightsMessage | Refused | None = None
-        """The newest weights opened (signature checked, decoded), or why they were refused: what `update` takes."""
+        self.policy = policy
+        """The policy whose spare network the opener tries weights on (None: `update` tries them on the loop)."""
+        self._pending: Opened | Refused | None = None
+        """The newest weights opened (signature checked, decoded, tried), or why they were refused: what `update` takes."""
+        self.open_cpu_s = 0.0
+        """CPU seconds spent opening payloads (copy out of Zenoh, signature, decode, tensor checks and probe), any thread."""
+        self.update_cpu_s = 0.0
+        """CPU seconds `update` spent on the loop taking weights."""
+        self.opened = 0
+        """Payloads opened."""
         self._closed = False
         self.unconfirmed: int | None = None
         """The version last refused as a jump, until a version is taken: what a confirming successor must lie beyond."""
@@ -110,18 +139,38 @@ class WeightSubscriber:
                 payload, self._arrival = self._arrival, None
                 if self._closed or payload is None:
                     return
-            opened = self._open(payload.to_bytes())
+            opened = self._open(payload)
             with self._lock:
                 self._pending = opened
 
-    def _open(self, data: bytes) -> WeightsMessage | Refused:
-        """The weights message in signed ``data``, or why it is refused (the signature first, before a byte is decoded)."""
+    def _open(self, payload: zenoh.ZBytes) -> Opened | Refused:
+        """The weights message in a signed payload, tried on the policy's spare network, or why it is refused (the
+        signature first, before a byte is decoded)."""
+        start = time.thread_time()
         try:
-            return decode_weights(cast(bytes, self._verified(data)))  # the codec's decoders take any bytes-like view
+            return self._open_bytes(payload.to_bytes())
+        finally:
+            self.open_cpu_s += time.thread_time() - start
+            self.opened += 1
+
+    def _open_bytes(self, data: bytes) -> Opened | Refused:
+        try:
+            msg = decode_weights(cast(bytes, self._verified(data)))  # the codec's decoders take any bytes-like view
         except (SignatureError, SigningKeyError) as e:
             return Refused("signature", str(e))
         except CodecError as e:
             return Refused("message", str(e))
+        return Opened(msg, self._try(msg))
+
+    def _try(self, msg: WeightsMessage) -> TriedWeights | WeightsError | None:
+        """``msg``'s tensors checked and probed on the policy's spare network, if they are for its kind and architecture."""
+        policy = self.policy
+        if policy is None or msg.policy != self.policy_kind or msg.fingerprint != policy.fingerprint:
+            return None  # refused whole by `update`, or tried there
+        try:
+            return policy.try_out(msg.payload)
+        except WeightsError as e:
+            return e
 
     def fetch_latest(self, timeout: float = 2.0) -> bool:
         """Ask the learner for the current weights (late joiners); True if a signed answer came.
@@ -132,7 +181,7 @@ class WeightSubscriber:
         for reply in self.session.get(self.key, timeout=timeout):
             if reply.ok is None:
                 continue
-            opened = self._open(reply.ok.payload.to_bytes())
+            opened = self._open(reply.ok.payload)
             if isinstance(opened, Refused) and opened.reason == "signature":
                 self._refuse("signature", opened.why, None)
                 continue
@@ -144,11 +193,19 @@ class WeightSubscriber:
     def update(self, policy: LearnedPolicy) -> bool:
         """Load the pending weights if they pass every check and are newer; True if the policy changed."""
         with self._lock:
-            msg, self._pending = self._pending, None
-        if msg is None:
+            opened, self._pending = self._pending, None
+        if opened is None:
             return False
-        if isinstance(msg, Refused):
-            return self._refuse(msg.reason, msg.why, policy)
+        start = time.thread_time()
+        try:
+            return self._take(opened, policy)
+        finally:
+            self.update_cpu_s += time.thread_time() - start
+
+    def _take(self, opened: Opened | Refused, policy: LearnedPolicy) -> bool:
+        if isinstance(opened, Refused):
+            return self._refuse(opened.reason, opened.why, policy)
+        msg = opened.message
         if msg.policy != self.policy_kind:
             return self._refuse("policy", f"weights are for a {msg.policy} policy, this actor drives {self.policy_kind}", policy)
         if msg.fingerprint != policy.fingerprint:
@@ -164,7 +221,10 @@ class WeightSubscriber:
             why = f"version {msg.version} is more than {self.max_version_jump} ahead of version {policy.version}; taken once the next version confirms it"
             return self._refuse("jump", why, policy)
         try:
-            policy.update(msg.payload)
+            tried = opened.tried if opened.tried is not None and policy is self.policy else policy.try_out(msg.payload)
+            if isinstance(tried, WeightsError):
+                raise tried
+            policy.take(tried)
         except WeightsError as e:
             policy.refused_up_to = max(policy.refused_up_to, msg.version)  # never taken again: re-announced, it is ignored
             return self._refuse("tensors", str(e), policy)

@@ -14,7 +14,7 @@ from common.codec import WeightsMessage, decode_weights, encode_weights
 from common.models import ModelSettings, build_model
 from common.signing import HEADER_BYTES, WeightsSigner, public_key_path
 from common.weights import fingerprint, to_named_tensors
-from services.actor.policies import LearnedPolicy
+from services.actor.policies import LearnedPolicy, TriedWeights
 from services.actor.weight_subscriber import WeightSubscriber
 from services.learner.learner import LearnerSettings
 from services.learner.service import LearnerService
@@ -86,12 +86,18 @@ def test_weights_for_the_model_load_and_other_architectures_are_refused_by_finge
         sub.close()
 
 
-def test_forged_unsigned_and_one_bit_altered_weights_are_refused_and_the_last_good_version_drives(router, run_dir, tmp_path, signer):
+OFF_LOOP = pytest.mark.parametrize("off_loop", [False, True], ids=["tried-on-the-loop", "tried-by-the-opener"])
+"""Either way the subscriber may be made: without the policy (`update` checks and probes the tensors on the loop) or
+with it (the opener thread does, on the policy's spare network, and the loop only copies the values in)."""
+
+
+@OFF_LOOP
+def test_forged_unsigned_and_one_bit_altered_weights_are_refused_and_the_last_good_version_drives(router, run_dir, tmp_path, signer, off_loop, caplog):
     policy = LearnedPolicy(SMALL)
     good, other = build_model(SMALL), build_model(SMALL)
     stranger = WeightsSigner.for_run(tmp_path / "stranger", RUN)  # a key pair of its own, same run name
     with open_session(router.client_options()) as actor:
-        sub = WeightSubscriber(actor, RUN, "branched", key_path=public_key_path(run_dir))
+        sub = WeightSubscriber(actor, RUN, "branched", key_path=public_key_path(run_dir), policy=policy if off_loop else None)
         assert _deliver(router, sub, policy, signer.sign(_weights(good, 1)))
         rng = np.random.default_rng(0)
         attempts = [stranger.sign(_weights(other, 2)), _weights(other, 2)]  # forged, unsigned
@@ -104,6 +110,8 @@ def test_forged_unsigned_and_one_bit_altered_weights_are_refused_and_the_last_go
             assert not _deliver(router, sub, policy, data)
         assert sub.refusals == {"signature": 10} and sub.refused == 10
         assert policy.version == 1 and _same_weights(policy, good)
+        said = [r.getMessage() for r in caplog.records if r.name == "services.actor.weight_subscriber" and r.levelname == "ERROR"]
+        assert said and said[0].startswith("refused weights (signature): ") and said[0].endswith("driving on with version 1")
         # Weights of another run, signed with this run's own key: refused as well.
         elsewhere = WeightsSigner.for_run(run_dir, "another-run")
         assert not _deliver(router, sub, policy, elsewhere.sign(_weights(other, 2)))
@@ -133,12 +141,14 @@ def test_a_stray_huge_version_is_refused_and_a_learner_really_ahead_is_followed(
         sub.close()
 
 
-def test_weights_out_of_range_are_refused_at_load_and_not_taken_again(router, run_dir, signer):
+@OFF_LOOP
+def test_weights_out_of_range_are_refused_at_load_and_not_taken_again(router, run_dir, signer, off_loop):
     full = ModelSettings(policy="subgoal")  # the size actors drive: 84x84 frames, 256-wide layers
     policy = LearnedPolicy(full)
     model = build_model(full)
+    params = [(p, p.data_ptr()) for p in policy.model.parameters()]
     with open_session(router.client_options()) as actor:
-        sub = WeightSubscriber(actor, RUN, "subgoal", key_path=public_key_path(run_dir))
+        sub = WeightSubscriber(actor, RUN, "subgoal", key_path=public_key_path(run_dir), policy=policy if off_loop else None)
         assert _deliver(router, sub, policy, signer.sign(_weights(model, 0)))
         # ×10⁶ (finite): the weights that once turned the policy's output NaN; past the 1e3 a weight may have.
         assert not _deliver(router, sub, policy, signer.sign(_weights(model, 1, scale=1e6)))
@@ -154,6 +164,34 @@ def test_weights_out_of_range_are_refused_at_load_and_not_taken_again(router, ru
         assert not _deliver(router, sub, policy, signer.sign(_weights(flat, 2)))
         assert sub.refusals == {"tensors": 2} and policy.version == 0 and _same_weights(policy, model)
         assert _deliver(router, sub, policy, signer.sign(_weights(model, 3)))
+        assert [(p, p.data_ptr()) for p in policy.model.parameters()] == params  # the model driving is the same, values copied in
+        assert sub.opened == 5 and sub.open_cpu_s > 0 and sub.update_cpu_s > 0
+        sub.close()
+
+
+def test_given_the_policy_the_opener_checks_and_probes_weights_off_the_loop(router, run_dir, signer):
+    full = ModelSettings(policy="subgoal")
+    policy = LearnedPolicy(full)
+    model = build_model(full)
+    with open_session(router.client_options()) as actor, open_session(router.client_options()) as learner:
+        sub = WeightSubscriber(actor, RUN, "subgoal", key_path=public_key_path(run_dir), policy=policy)
+        put_reliable(learner, keys.learner_weights(RUN), signer.sign(_weights(model, 0)))
+        assert wait_until(lambda: sub._pending is not None, timeout=5)
+        tried = sub._pending.tried
+        assert isinstance(tried, TriedWeights) and tried.problem is None and tried.weights.version == 0
+        assert policy.version == -1  # nothing of the model driving touched yet
+        flat = build_model(full)
+        with torch.no_grad():
+            for p in flat.parameters():
+                p.fill_(1e3)  # within the cap; the outputs overflow on the probe frames
+        put_reliable(learner, keys.learner_weights(RUN), signer.sign(_weights(flat, 1)))
+        assert wait_until(lambda: sub._pending is not None and sub._pending.message.version == 1, timeout=5)
+        tried = sub._pending.tried
+        assert isinstance(tried, TriedWeights) and "not finite on the probe inputs" in tried.problem
+        assert not sub.update(policy) and sub.refusals == {"tensors": 1} and policy.version == -1  # version 0 was replaced by 1
+        put_reliable(learner, keys.learner_weights(RUN), signer.sign(_weights(model, 2)))
+        assert wait_until(lambda: sub._pending is not None, timeout=5)
+        assert sub.update(policy) and policy.version == 2 and _same_weights(policy, model)
         sub.close()
 
 
@@ -169,7 +207,7 @@ def test_bf16_weights_drive_within_its_rounding_in_the_policys_own_parameters(ro
         with open_session(router.client_options()) as learner:
             put_reliable(learner, keys.learner_weights(RUN), narrow)
             assert wait_until(lambda: sub._pending is not None, timeout=5)
-        assert isinstance(sub._pending, WeightsMessage)  # signature checked and decoded off the actor's loop, before update
+        assert isinstance(sub._pending.message, WeightsMessage)  # signature checked and decoded off the actor's loop, before update
         assert sub.update(policy) and policy.version == 0
         for got, want in zip(policy.model.state_dict().values(), model.state_dict().values()):
             assert got.dtype == torch.float32 and torch.equal(got, want.to(torch.bfloat16).float())
