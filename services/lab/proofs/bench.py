@@ -8,10 +8,11 @@ Prints one table per measurement (numbers go into docs/benchmarks.md):
    and backtracker in one process (the ratio is the cost the bus adds), per scenario;
 2. weight propagation: learner put → swapped in every actor, p50/p99 ms, for the real
    model size, with 1 and 4 actor processes, float32 on the wire and bfloat16
-   (``--weights-bf16``);
+   (``--weights-bf16``), and the CPU one actor spends per version (on its loop);
 3. verdict round trip (state put → verdict received) p50/p99 ms, from (1)'s actors;
 4. ingest throughput: frames per second acknowledged durable, one shipper to the learner's
-   ingest server and data set;
+   ingest server and data set; and a learner waiting idle, its wake-ups per second (its
+   voluntary context switches: the loop sleeps until something arrives);
 5. aggregate steps/s with 1, 2 and 4 actors;
 6. actor steps/s with and without a monitor subscribed to everything;
 7. the codec: µs per decode and encode, and MB/s, of a step's state, a 100-step segment
@@ -22,6 +23,15 @@ Prints one table per measurement (numbers go into docs/benchmarks.md):
    with the learner's defaults (but a shorter behaviour cloning) drives ``--async-seconds``;
    for every takeover whose weights reached both actors meanwhile, p50/p90/max of the
    total and its parts (common/latency.py).
+
+10. one verdict round trip traced at each hand-off (services/lab/proofs/rtt_trace.py).
+
+Every ratio (stack, scaling, monitor, the weights' bfloat16 against float32) is measured
+in ``--rounds`` alternating rounds (A, B, A, B ...) within the run and printed as the
+median of the per-round ratios with their min-max, led by ``unstable`` or ``not
+separable`` when the rounds say so (services/lab/proofs/rounds.py): a shared machine
+drifts between rounds, not within one. The first line says the CPU and the flags that
+decide training's speed.
 
 Everything runs on this machine over loopback, with real processes where the system has
 them. The policy is an untrained sub-goal network (inference costs the same).
@@ -50,6 +60,7 @@ from common.options import settings_command
 from common.policy_kind import PolicyKind
 from common.settings import flag
 from common.world import Scenario
+from services.lab.proofs.rounds import ratio_stats
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -60,6 +71,38 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+# -- the machine -------------------------------------------------------------------------------
+
+TRAINING_FLAGS = ("amx_tile", "amx_bf16", "avx512_bf16", "avx512f", "avx2")
+"""CPU flags that decide how fast training runs: AMX and AVX-512 BF16 make bf16 pay (`--precision auto`), AVX-512F and AVX2 the fp32 kernels."""
+
+
+def cpu_summary(cpuinfo: str, cores: int | None) -> dict:
+    """The model name, core count and which of `TRAINING_FLAGS` the first processor of /proc/cpuinfo's text has."""
+    model, flags = "unknown", set[str]()
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        name = name.strip()
+        if name == "model name" and model == "unknown":
+            model = value.strip()
+        elif name == "flags" and not flags:
+            flags = set(value.split())
+    return {"model": model, "cores": cores, "flags": {f: f in flags for f in TRAINING_FLAGS}}
+
+
+def cpu_line(summary: dict) -> str:
+    flags = ", ".join(f"{f} {'yes' if there else 'no'}" for f, there in summary["flags"].items())
+    return f"cpu: {summary['model']}, {summary['cores']} cores; {flags}"
+
+
+def _this_cpu() -> dict:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    return cpu_summary(text, os.cpu_count())
 
 
 # -- 0: the world alone ------------------------------------------------------------------------
@@ -180,6 +223,38 @@ def cluster_drive(scenario: str, actors: int, minutes: float, monitor: bool = Fa
     return {"actors": out, "aggregate_steps_per_s": sum(a["steps"] for a in out) / max(a["seconds"] for a in out)}
 
 
+# -- 4: the learner asleep -----------------------------------------------------------------
+
+
+def context_switches(pid: int) -> dict[str, int]:
+    """Voluntary context switches of process ``pid``: its main thread's, and all its threads' together (/proc)."""
+
+    def switches(status: Path) -> int:
+        for line in status.read_text().splitlines():
+            if line.startswith("voluntary_ctxt_switches:"):
+                return int(line.split()[1])
+        return 0
+
+    tasks = Path(f"/proc/{pid}/task")
+    return {"main": switches(Path(f"/proc/{pid}/status")), "all": sum(switches(t / "status") for t in tasks.iterdir() if (t / "status").exists())}
+
+
+def idle_wakeups(seconds: float = 10.0) -> dict:
+    """A learner waiting for its first actor (nothing arrives): its voluntary context switches per second over ``seconds``,
+    the main thread's (the loop) and all its threads' (Zenoh's too), after it is on the bus."""
+    from services.lab.launcher.cluster import Cluster
+
+    with tempfile.TemporaryDirectory() as d, Cluster("bench", Path(d) / "logs", cwd=ROOT) as c:
+        common, login = _secured_bus(c, Path(d), ["car-0"], lambda sample: None)
+        proc = c.start("learner", "learner", *common, "--runs-dir", d, "--min-actors", "1", "--threads", "1", *login("learner"), token=("learner", "main"))
+        c.wait_on_bus(["learner"])
+        time.sleep(2.0)  # past its start-up
+        before, t0 = context_switches(proc.pid), time.monotonic()
+        time.sleep(seconds)
+        after, elapsed = context_switches(proc.pid), time.monotonic() - t0
+    return {"seconds": elapsed, **{f"{k}_per_s": (after[k] - before[k]) / elapsed for k in before}}
+
+
 # -- 9: takeover-to-weights latency, async ---------------------------------------------------
 
 ASYNC_ACTORS = 2
@@ -249,7 +324,8 @@ def _until(c, done, timeout: float, what: str) -> None:
 
 
 def weight_probe(endpoint: str, run: str, versions: int, key_path: str) -> None:
-    """An actor's weight path alone: subscribe, swap in between 1 ms 'steps', print when each version landed."""
+    """An actor's weight path alone: subscribe, swap in between 1 ms 'steps', print when each version landed and the CPU
+    its subscriber spent on it (opening it off the loop: copy, signature, decode, tensor checks, probe; taking it on the loop)."""
     from common.bus import ZenohOptions, open_session
     from common.models import ModelSettings
     from services.actor.policies import LearnedPolicy
@@ -257,17 +333,35 @@ def weight_probe(endpoint: str, run: str, versions: int, key_path: str) -> None:
 
     policy = LearnedPolicy(ModelSettings(policy=PolicyKind.subgoal))
     with open_session(ZenohOptions(connect=[endpoint], gossip=False)) as session:
-        sub = WeightSubscriber(session, run, "subgoal", key_path=key_path)
+        sub = WeightSubscriber(session, run, "subgoal", key_path=key_path, policy=policy)
         print("ready", flush=True)
+        opened, taken = 0.0, 0.0
         while policy.version < versions - 1:
             if sub.update(policy):
-                print(json.dumps({"version": policy.version, "t": time.time()}), flush=True)
+                cpu = {"open_ms": 1e3 * (sub.open_cpu_s - opened), "update_ms": 1e3 * (sub.update_cpu_s - taken)}
+                opened, taken = sub.open_cpu_s, sub.update_cpu_s
+                print(json.dumps({"version": policy.version, "t": time.time(), **cpu}), flush=True)
             time.sleep(0.001)
         sub.close()
 
 
-def weight_propagation(actors: int, versions: int = 20, bf16: bool = False) -> dict:
-    """Sign and put ``versions`` versions 0.3 s apart to ``actors`` probe processes; the latency of each to the last actor."""
+WIRES = ("float32", "bfloat16")
+
+
+def wire_of(version: int, per_round: int) -> str:
+    """The wire of ``version`` in `weight_propagation`'s sequence: version 0 warms up (float32); then each round puts
+    ``per_round`` versions of each wire, float32 first in even rounds and bfloat16 first in odd ones."""
+    if version == 0:
+        return "float32"
+    r, i = divmod(version - 1, 2 * per_round)
+    first = WIRES[r % 2]
+    return first if i < per_round else WIRES[1 - r % 2]
+
+
+def weight_propagation(actors: int, rounds: int = 3, per_round: int = 4) -> dict:
+    """Sign and put versions 0.3 s apart to ``actors`` probe processes, float32 and bfloat16 in alternating rounds
+    (`wire_of`); per wire the latency of each version to the last actor (p50/p99) and the CPU per version in one actor
+    (median); the per-round ratio of bfloat16's median latency to float32's."""
     import torch
 
     from common import keys
@@ -278,6 +372,7 @@ def weight_propagation(actors: int, versions: int = 20, bf16: bool = False) -> d
     from common.weights import fingerprint, to_named_tensors
     from services.router import run_router
 
+    versions = 1 + 2 * rounds * per_round
     port = _free_port()
     endpoint, stop, ready = f"tcp/127.0.0.1:{port}", threading.Event(), threading.Event()
     router = threading.Thread(target=run_router, args=([endpoint], None, stop), kwargs={"ready": ready, "secrets": None}, daemon=True)
@@ -301,34 +396,48 @@ def weight_propagation(actors: int, versions: int = 20, bf16: bool = False) -> d
         for p in probes:
             assert p.stdout is not None and p.stdout.readline().strip() == "ready"
         model = build_model(ModelSettings(policy=PolicyKind.subgoal))
-        put_at, size = {}, 0
+        put_at, size = {}, {}
         with open_session(ZenohOptions(connect=[endpoint], gossip=False)) as session:
             time.sleep(0.5)
             for v in range(versions):
                 with torch.no_grad():
                     for param in model.parameters():
                         param.add_(0.001)
-                data = signer.sign(encode_weights(to_named_tensors(model, v, bf16=bf16), "subgoal", fingerprint(model)))
-                size = len(data)
+                wire = wire_of(v, per_round)
+                data = signer.sign(encode_weights(to_named_tensors(model, v, bf16=wire == "bfloat16"), "subgoal", fingerprint(model)))
+                size[wire] = len(data)
                 put_at[v] = time.time()
                 put_reliable(session, keys.learner_weights("wbench"), data)
                 time.sleep(0.3)
-        landed: dict[int, list[float]] = {}
+        landed: dict[int, list[dict]] = {}
         for p in probes:
-            out, _ = p.communicate(timeout=60)
-            for line in out.splitlines():
+            printed, _ = p.communicate(timeout=60)
+            for line in printed.splitlines():
                 if line.startswith("{"):
                     r = json.loads(line)
-                    landed.setdefault(r["version"], []).append(r["t"])
-        latencies = [1e3 * (max(ts) - put_at[v]) for v, ts in landed.items() if len(ts) == actors]
-        return {
-            "actors": actors,
-            "wire": "bfloat16" if bf16 else "float32",
-            "versions": len(latencies),
-            "mb": size / 1e6,
-            "p50_ms": latency.percentile(latencies, 0.5),
-            "p99_ms": latency.percentile(latencies, 0.99),
-        }
+                    landed.setdefault(r["version"], []).append(r)
+        complete = {v: rs for v, rs in landed.items() if len(rs) == actors and v > 0}  # version 0 warms up
+        latency_ms = {v: 1e3 * (max(r["t"] for r in rs) - put_at[v]) for v, rs in complete.items()}
+        out: dict = {"actors": actors, "rounds": rounds, "versions": len(complete)}
+        for wire in WIRES:
+            mine = [v for v in complete if wire_of(v, per_round) == wire]
+            cpu = [r["open_ms"] + r["update_ms"] for v in mine for r in complete[v]]
+            out[wire] = {
+                "versions": len(mine),
+                "mb": size[wire] / 1e6,
+                "p50_ms": latency.percentile([latency_ms[v] for v in mine], 0.5),
+                "p99_ms": latency.percentile([latency_ms[v] for v in mine], 0.99),
+                "cpu_ms": latency.percentile(cpu, 0.5),
+                "loop_cpu_ms": latency.percentile([r["update_ms"] for v in mine for r in complete[v]], 0.5),
+            }
+
+        def round_p50(wire: str, r: int) -> float:
+            return latency.percentile([ms for v, ms in latency_ms.items() if wire_of(v, per_round) == wire and (v - 1) // (2 * per_round) == r], 0.5)
+
+        by_round = {wire: [round_p50(wire, r) for r in range(rounds)] for wire in WIRES}
+        ratio = ratio_stats(by_round["float32"], by_round["bfloat16"])
+        out["ratio"], out["ratio_text"] = ratio.as_dict(), ratio.text()
+        return out
     finally:
         for p in probes:
             if p.poll() is None:
@@ -480,7 +589,7 @@ class BenchPart(enum.StrEnum):
     weights = "weights"
     """(2) weight propagation."""
     ingest = "ingest"
-    """(4) ingest throughput."""
+    """(4) ingest throughput; an idle learner's wake-ups per second."""
     scaling = "scaling"
     """(5) aggregate steps/s with 1, 2 and 4 actors."""
     monitor = "monitor"
@@ -491,20 +600,24 @@ class BenchPart(enum.StrEnum):
     """(8) training samples/s per policy and trunk, fp32 against bf16."""
     async_ = "async"
     """(9) takeover → weights trained on it in every actor, in the async schedule."""
+    rtt = "rtt"
+    """(10) one verdict round trip traced at each hand-off."""
 
 
 @dataclass
 class BenchSettings:
     """What `lfi bench` measures, and how long."""
 
-    minutes: float = 1.0
-    """Simulated minutes each actor drives per measurement."""
+    minutes: float = 0.5
+    """Simulated minutes each actor drives per measurement (each round of it)."""
+    rounds: int = 3
+    """Rounds of each ratio's sides, alternating (A, B, A, B ...): stack, weights, scaling, monitor."""
     scenarios: list[Scenario] = field(default_factory=lambda: [Scenario.highway, Scenario.racetrack], metadata=flag("scenario"))
     """Scenarios for (1) (repeatable); (5) and (6) drive the first."""
     out: str | None = None
     """Also write the results as JSON here."""
     parts: list[BenchPart] = field(default_factory=lambda: list(BenchPart), metadata=flag("only"))
-    """Run only these parts (repeatable): env, stack, weights, ingest, scaling, monitor, codec, train, async."""
+    """Run only these parts (repeatable): env, stack, weights, ingest, scaling, monitor, codec, train, async, rtt."""
     device: str = "cpu"
     """train: where the learner trains (cpu, cuda, auto)."""
     seconds: float = 10.0
@@ -535,8 +648,14 @@ def run_bench(settings: BenchSettings) -> None:
     minutes, scenarios, out, parts = settings.minutes, [s.value for s in settings.scenarios], settings.out, set(settings.parts)
     device, seconds, threads = settings.device, settings.seconds, settings.threads
     results: dict = {}
+    if settings.rounds < 1:
+        typer.echo(f"error: --rounds must be at least 1, got {settings.rounds}", err=True)
+        raise typer.Exit(2)
     if "train" in parts:
         _check_train_device(device)
+    cpu = _this_cpu()
+    results["cpu"] = cpu
+    typer.echo(cpu_line(cpu) + "\n")
     if "env" in parts:
         typer.echo("(0) simulators alone: steps/s, expert driving, 84x84x4 frames rendered")
         typer.echo("world | steps/s")
@@ -550,43 +669,72 @@ def run_bench(settings: BenchSettings) -> None:
         results["env/truck-sim"] = truck
         typer.echo(f"truck-sim (pybullet, TinyRenderer {truck['render_ms']:.1f} ms/frame) | {truck['steps_per_second']:.1f}")
         typer.echo("")
+    rounds = settings.rounds
     if "stack" in parts:
-        typer.echo("(1) actor steps/s: full stack vs one process; (3) verdict round trip")
-        typer.echo("scenario | in-process steps/s | full stack steps/s | ratio | rtt p50 ms | rtt p99 ms")
+        typer.echo(f"(1) actor steps/s: full stack vs one process, {rounds} alternating rounds; (3) verdict round trip")
+        typer.echo("scenario | in-process steps/s | full stack steps/s | ratio, median of the rounds (min-max) | rtt p50 ms | rtt p99 ms")
     for scenario in scenarios if "stack" in parts else ():
-        base = in_process_steps_per_s(scenario, minutes)
-        full = cluster_drive(scenario, 1, minutes)
-        a = full["actors"][0]
-        results[f"stack/{scenario}"] = {"in_process": base, "full": a}
-        typer.echo(f"{scenario} | {base:.1f} | {a['steps_per_s']:.1f} | {a['steps_per_s'] / base:.2f} | {a['rtt_p50_ms']:.2f} | {a['rtt_p99_ms']:.2f}")
+        base, full = [], []
+        for _ in range(rounds):
+            base.append(in_process_steps_per_s(scenario, minutes))
+            full.append(cluster_drive(scenario, 1, minutes)["actors"][0])
+        ratio = ratio_stats(base, [a["steps_per_s"] for a in full])
+        results[f"stack/{scenario}"] = {"in_process": base, "full": full, "ratio": ratio.as_dict()}
+        typer.echo(
+            f"{scenario} | {_med(base):.1f} | {_med([a['steps_per_s'] for a in full]):.1f} | {ratio.text()} | "
+            f"{_med([a['rtt_p50_ms'] for a in full]):.2f} | {_med([a['rtt_p99_ms'] for a in full]):.2f}"
+        )
     if "weights" in parts:
-        typer.echo("\n(2) weight propagation, learner put -> swapped in every actor")
-        typer.echo("actors | wire | versions | MB | p50 ms | p99 ms")
-    for n, bf16 in [(n, bf16) for bf16 in (False, True) for n in (1, 4)] if "weights" in parts else ():
-        w = weight_propagation(n, bf16=bf16)
-        results[f"weights/{n}" + ("/bf16" if bf16 else "")] = w
-        typer.echo(f"{n} | {w['wire']} | {w['versions']} | {w['mb']:.1f} | {w['p50_ms']:.1f} | {w['p99_ms']:.1f}")
+        typer.echo(f"\n(2) weight propagation, learner put -> swapped in every actor, float32 and bfloat16 in {rounds} alternating rounds")
+        typer.echo("actors | wire | versions | MB | p50 ms | p99 ms | CPU ms per version per actor (on its loop) | bfloat16 / float32 p50")
+    for n in (1, 4) if "weights" in parts else ():
+        w = weight_propagation(n, rounds=rounds)
+        results[f"weights/{n}"] = w
+        for wire in WIRES:
+            x = w[wire]
+            versus = w["ratio_text"] if wire == "bfloat16" else "-"
+            cpu_ms = f"{x['cpu_ms']:.1f} ({x['loop_cpu_ms']:.2f})"
+            typer.echo(f"{n} | {wire} | {x['versions']} | {x['mb']:.1f} | {x['p50_ms']:.1f} | {x['p99_ms']:.1f} | {cpu_ms} | {versus}")
     if "ingest" in parts:
         typer.echo("\n(4) ingest throughput (100-step segments of 84x84 frames, acknowledged after fsync)")
         i = ingest_throughput()
         results["ingest"] = i
         typer.echo(f"segments {i['segments']} | frames {i['frames']} | {i['seconds']:.2f} s | {i['frames_per_s']:.0f} frames/s")
+        w = idle_wakeups(10.0)
+        results["ingest/idle"] = w
+        typer.echo(
+            f"an idle learner (waiting for its first actor), voluntary context switches over 10 s: its loop's thread {w['main_per_s']:.1f}/s, "
+            f"all its threads {w['all_per_s']:.1f}/s"
+        )
     if "scaling" in parts:
-        typer.echo(f"\n(5) aggregate steps/s, {scenarios[0]}")
-        typer.echo("actors | aggregate steps/s | per actor")
-    for n in (1, 2, 4) if "scaling" in parts else ():
-        c = cluster_drive(scenarios[0], n, minutes)
-        results[f"scaling/{n}"] = c
-        typer.echo(f"{n} | {c['aggregate_steps_per_s']:.1f} | " + ", ".join(f"{a['steps_per_s']:.1f}" for a in c["actors"]))
+        typer.echo(f"\n(5) aggregate steps/s, {scenarios[0]}, 1, 2 and 4 actors in {rounds} alternating rounds")
+        typer.echo("actors | aggregate steps/s | per actor | aggregate / 1 actor's, median of the rounds (min-max)")
+        runs: dict[int, list[dict]] = {1: [], 2: [], 4: []}
+        for _ in range(rounds):
+            for n in runs:
+                runs[n].append(cluster_drive(scenarios[0], n, minutes))
+        ones = [c["aggregate_steps_per_s"] for c in runs[1]]
+        for n, cs in runs.items():
+            ratio = ratio_stats(ones, [c["aggregate_steps_per_s"] for c in cs])
+            results[f"scaling/{n}"] = {"runs": cs, "ratio": ratio.as_dict()}
+            per_actor = [_med([c["actors"][k]["steps_per_s"] for c in cs]) for k in range(n)]
+            aggregate = _med([c["aggregate_steps_per_s"] for c in cs])
+            typer.echo(f"{n} | {aggregate:.1f} | " + ", ".join(f"{a:.1f}" for a in per_actor) + f" | {ratio.text() if n > 1 else '-'}")
     if "monitor" in parts:
-        typer.echo(f"\n(6) actor steps/s without and with a monitor subscribed, 2 actors, {scenarios[0]}")
-        typer.echo("monitor | per-actor steps/s | aggregate")
-        for with_monitor in (False, True):
-            c = cluster_drive(scenarios[0], 2, minutes, monitor=with_monitor)
-            results[f"monitor/{with_monitor}"] = c
+        typer.echo(f"\n(6) actor steps/s without and with a monitor subscribed, 2 actors, {scenarios[0]}, {rounds} alternating rounds")
+        typer.echo("monitor | per-actor steps/s | aggregate | with / without, median of the rounds (min-max)")
+        runs_m: dict[bool, list[dict]] = {False: [], True: []}
+        for _ in range(rounds):
+            for with_monitor in runs_m:
+                runs_m[with_monitor].append(cluster_drive(scenarios[0], 2, minutes, monitor=with_monitor))
+        ratio = ratio_stats([c["aggregate_steps_per_s"] for c in runs_m[False]], [c["aggregate_steps_per_s"] for c in runs_m[True]])
+        results["monitor"] = {"without": runs_m[False], "with": runs_m[True], "ratio": ratio.as_dict()}
+        for with_monitor, cs in runs_m.items():
+            per_actor = [_med([c["actors"][k]["steps_per_s"] for c in cs]) for k in range(2)]
             typer.echo(
-                f"{'yes' if with_monitor else 'no'} | " + ", ".join(f"{a['steps_per_s']:.1f}" for a in c["actors"]) + f" | {c['aggregate_steps_per_s']:.1f}"
-            )
+                f"{'yes' if with_monitor else 'no'} | " + ", ".join(f"{a:.1f}" for a in per_actor)
+                + f" | {_med([c['aggregate_steps_per_s'] for c in cs]):.1f} | {ratio.text() if with_monitor else '-'}"
+            )  # fmt: skip
     if "codec" in parts:
         typer.echo("\n(7) codec, median of 50: a step's state, a 100-step segment (84x84 frames, stack 4), the sub-goal model's weights")
         typer.echo("message | bytes | decode µs | decode MB/s | encode µs | encode MB/s")
@@ -625,8 +773,25 @@ def run_bench(settings: BenchSettings) -> None:
         for name in latency.PARTS:
             q = a[name]
             typer.echo(f"{latency.LABELS[name]} | {q['p50']:.2f} | {q['p90']:.2f} | {q['max']:.2f}")
+    if "rtt" in parts:
+        from services.lab.proofs.rtt_trace import LABELS, trace
+
+        typer.echo("\n(10) one verdict round trip traced at each hand-off: an actor's link and a real overseer process over a router, 1000 states 20 ms apart")
+        typer.echo("leg | p50 ms | p99 ms")
+        traced = trace(1000)
+        results["rtt"] = traced
+        for (start, end), label in LABELS.items():
+            leg = traced[f"{start}-{end}"]
+            typer.echo(f"{label} | {leg['p50']:.3f} | {leg['p99']:.3f}")
+        whole = traced["sent-returned"]
+        typer.echo(f"round trip, state put -> verdict in the actor's loop | {whole['p50']:.3f} | {whole['p99']:.3f}")
     if out:
         Path(out).write_text(json.dumps(results, indent=2))
+
+
+def _med(values: list[float]) -> float:
+    """The median of a part's rounds (nearest rank from below, as every percentile here)."""
+    return latency.percentile(values, 0.5)
 
 
 def _check_train_device(device: str) -> None:
