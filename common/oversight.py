@@ -40,6 +40,13 @@ class ExpertSettings:
     max_lateral_speed: float = 1.5
     """Largest speed across the lane the expert aims for, m/s: a lane change of 4 m takes ~3.5 s at
     the highway's 25 m/s (this project's expert before: unbounded, so a lane change ran at full lock)."""
+    yield_clearance_m: float = 3.0
+    """While a lane change is commanded and the car has not crossed into the target lane yet, the expert keeps
+    to the lane it is leaving as long as a vehicle is alongside on the target side (now or within the look-ahead
+    of `Features.clear_left/right`) closer than this, m: a car in the next lane is ~2 m away, one two lanes over
+    ~6 m. Without it (0, this project's expert before) the expert, taking over from a policy that had slowed
+    far below the traffic, steered into a car coming up from behind in the target lane (a crash past the
+    overseer on the test bank)."""
     brake_ttc_s: float = 3.0
     """Brake when time-to-collision with the car ahead drops below this, s."""
     brake_headway_s: float = 0.8

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from common.driving import Features, wrap_angle
+from common.driving import COMMAND_FOLLOW, COMMAND_RIGHT, Features, wrap_angle
 from common.oversight import ExpertSettings
 
 
@@ -40,6 +40,7 @@ class Expert:
         """`steer` with the car at ``lateral_offset`` and ``heading_error`` instead of `f`'s (a predicted
         state of the danger judgement, services/overseer/danger.py), the rest of `f` as it is."""
         s = self.settings
+        lateral_offset = aimed_offset(f, lateral_offset, s.yield_clearance_m)
         speed = max(f.speed, 1.0)
         scale = min(1.0, s.gain_speed / speed) if s.gain_speed > 0 else 1.0
         lateral_speed_command = _clip(-s.kp_lateral * scale * lateral_offset, -s.max_lateral_speed, s.max_lateral_speed)
@@ -65,6 +66,20 @@ class Expert:
             return 0.0 if clear else 1.0
         too_close = f.gap < s.brake_gap_m + s.brake_headway_s * f.speed
         return 1.0 if (f.ttc < s.brake_ttc_s or too_close) else 0.0
+
+
+def aimed_offset(f: Features, lateral_offset: float, yield_clearance_m: float) -> float:
+    """The offset the expert steers to remove, for the car at ``lateral_offset`` from the commanded lane's centre:
+    that one, or, while it yields a lane change (`ExpertSettings.yield_clearance_m`), the offset from the centre of
+    the lane it is leaving (lateral offsets grow rightwards, so that lane's centre is a lane width the other way).
+    A lane change is under way where the corridor spans two lanes (the highway's; a truck's commands are routes)."""
+    changing = f.command != COMMAND_FOLLOW and f.corridor_hi - f.corridor_lo > 1.5 * f.lane_width
+    if not changing or yield_clearance_m <= 0 or abs(lateral_offset) <= f.lane_width / 2:
+        return lateral_offset
+    right = f.command == COMMAND_RIGHT
+    if (f.clear_right if right else f.clear_left) >= yield_clearance_m:
+        return lateral_offset
+    return lateral_offset + (f.lane_width if right else -f.lane_width)
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
