@@ -72,10 +72,16 @@ def made_up_steps(n: int = CASES) -> list[dict]:
 
 def as_recorded(settings):
     """The profile with the expert of the recording: its gains at every speed, no cap on the speed it aims across
-    the lane, a bang-bang brake (what the expert has gained since is no part of the rewrite this pins)."""
+    the lane, a bang-bang brake, no yielding of lane changes (what the expert has gained since is no part of the
+    rewrite this pins)."""
     e = settings.expert
     expert = dataclasses.replace(
-        e, gain_speed=0.0, max_lateral_speed=float("inf"), brake_release_ttc_s=e.brake_ttc_s, brake_release_headway_s=e.brake_headway_s
+        e,
+        gain_speed=0.0,
+        max_lateral_speed=float("inf"),
+        brake_release_ttc_s=e.brake_ttc_s,
+        brake_release_headway_s=e.brake_headway_s,
+        yield_clearance_m=0.0,
     )
     return dataclasses.replace(settings, expert=expert)
 
