@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,6 +78,24 @@ class _Route:
     next_change_at: float = 0.0
 
 
+def open_headless_display(env: dict | None = None) -> None:
+    """On Linux with no screen, SDL probes Wayland first and prints "error: XDG_RUNTIME_DIR is
+    invalid" before it falls back to its offscreen driver: open that driver directly, once per
+    process. SDL_VIDEODRIVER is set only while it opens, so nothing else sees it changed."""
+    env = os.environ if env is None else env
+    if not sys.platform.startswith("linux") or env.get("DISPLAY") or env.get("WAYLAND_DISPLAY") or env.get("SDL_VIDEODRIVER"):
+        return
+    import pygame
+
+    if pygame.display.get_init():
+        return
+    env["SDL_VIDEODRIVER"] = "offscreen"
+    try:
+        pygame.display.init()
+    finally:
+        del env["SDL_VIDEODRIVER"]
+
+
 class DrivingEnv(gym.Env):
     """Camera-to-control driving over highway-env; see the module docstring."""
 
@@ -86,6 +105,7 @@ class DrivingEnv(gym.Env):
         # An all-zeros camera is a silent failure; refuse it loudly.
         if os.environ.get("SDL_VIDEODRIVER") == "dummy":
             raise RuntimeError("SDL_VIDEODRIVER=dummy makes highway-env frames all zeros; unset it or use 'offscreen'")
+        open_headless_display()
         self.settings = (settings or WorldSettings()).resolved()
         s = self.settings
         self.observation_space = observation_space(s.frame_stack, s.frame_size, len(COMMAND_NAMES))

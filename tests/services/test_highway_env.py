@@ -156,3 +156,30 @@ def test_a_car_closing_in_from_behind_in_the_next_lane_counts_as_alongside():
         assert min(env._side_clearance(0.0)) == SIDE_MAX_M  # not alongside now
     finally:
         env.close()
+
+
+def test_a_machine_without_a_screen_renders_offscreen_without_sdls_wayland_error():
+    """SDL probes Wayland first and prints 'error: XDG_RUNTIME_DIR is invalid' on a headless
+    Linux machine, into the terminal of `deploy/up.sh`; the world opens the offscreen driver itself."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER", "XDG_RUNTIME_DIR")}
+    script = (
+        "import os; from services.actor.highway import DrivingEnv; e = DrivingEnv(); obs, _ = e.reset(seed=3); "
+        "print(round(float(obs['frames'].std()), 1), os.environ.get('SDL_VIDEODRIVER'))"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120, check=True)
+    std, driver = done.stdout.split()
+    assert float(std) > 5 and driver == "None"  # a real picture; the variable is not left set for the overseer's has_display
+    assert "XDG_RUNTIME_DIR" not in done.stderr
+
+
+def test_a_screen_or_a_chosen_driver_is_left_to_sdl():
+    from services.actor.highway import open_headless_display
+
+    for env in ({"DISPLAY": ":0"}, {"WAYLAND_DISPLAY": "wayland-0"}, {"SDL_VIDEODRIVER": "x11"}):
+        before = dict(env)
+        open_headless_display(env)
+        assert env == before

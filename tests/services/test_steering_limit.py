@@ -70,5 +70,7 @@ def test_a_jumpy_policy_is_held_in_a_real_highway_drive():
     held = policy & ~first
     assert held.sum() > 50
     assert (change[held] <= allowed[held] + 1e-6).all()
-    assert np.abs(applied[held]).max() < 0.2  # the ±0.45 it asked for never reached the wheels
+    # It reverses every 3 steps, so from a reversal it gains at most 3 allowed changes (the largest
+    # allowed is 0.10 a step, after the expert has braked to 11 m/s): the ±0.45 never reaches the wheels.
+    assert np.abs(applied[held]).max() <= 3 * allowed[held].max() + 1e-6 < 0.45
     assert metrics.crashes + metrics.departures == 0
