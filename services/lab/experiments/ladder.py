@@ -188,9 +188,19 @@ def with_setting(settings, path: list[str], value: str):
     current = getattr(settings, name)
     if rest:
         return dataclasses.replace(settings, **{name: with_setting(current, rest, value)})
+    return dataclasses.replace(settings, **{name: parse_like(current, value, name)})
+
+
+def parse_like(current, value: str, name: str):
+    """`value` read as `current`'s type: a bool from 1/true/yes, a tuple from comma-separated items of the
+    same count and types (``3,8``), a float for an unset number; ValueError for a tuple of the wrong length."""
+    if isinstance(current, tuple):
+        items = [v.strip() for v in value.split(",")]
+        if len(items) != len(current):
+            raise ValueError(f"{name} takes {len(current)} comma-separated values, got {value!r}")
+        return tuple(parse_like(c, v, name) for c, v in zip(current, items))
     kind = float if current is None else type(current)
-    parsed = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
-    return dataclasses.replace(settings, **{name: parsed})
+    return value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
 
 
 def main(argv: list[str] | None = None) -> None:
