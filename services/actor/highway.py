@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import MutableMapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,11 +79,11 @@ class _Route:
     next_change_at: float = 0.0
 
 
-def open_headless_display(env: dict | None = None) -> None:
+def open_headless_display(environ: MutableMapping[str, str] | None = None) -> None:
     """On Linux with no screen, SDL probes Wayland first and prints "error: XDG_RUNTIME_DIR is
     invalid" before it falls back to its offscreen driver: open that driver directly, once per
     process. SDL_VIDEODRIVER is set only while it opens, so nothing else sees it changed."""
-    env = os.environ if env is None else env
+    env = os.environ if environ is None else environ
     if not sys.platform.startswith("linux") or env.get("DISPLAY") or env.get("WAYLAND_DISPLAY") or env.get("SDL_VIDEODRIVER"):
         return
     import pygame

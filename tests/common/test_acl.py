@@ -222,7 +222,14 @@ def test_verdicts_put_again_and_the_schedule_asked_again_reach_only_their_own(se
         metrics = collect(mon, keys.metrics(RUN, "overseer", "sim"))
         learner.declare_queryable(keys.learner_schedule(RUN), lambda q: q.reply(q.key_expr, b"schedule"))
         other.declare_queryable(keys.learner_schedule(RUN), lambda q: q.reply(q.key_expr, b"forged schedule"))
+        # The subscribers' declarations reach the router in their own time (later on a loaded machine): put until
+        # the first one arrives, then count from there.
+        verdict_key = keys.overseer_command(RUN, "car-0")
+        assert wait_until(lambda: put_safety(overseer, verdict_key, b"ready") or verdicts, timeout=10, interval=0.05)
+        assert wait_until(lambda: put_latest(overseer, keys.metrics(RUN, "overseer", "sim"), b"ready") or metrics, timeout=10, interval=0.05)
         threading.Event().wait(0.3)
+        verdicts.clear()
+        metrics.clear()
         for _ in range(3):  # the overseer's heartbeat: the newest verdict again
             put_safety(overseer, keys.overseer_command(RUN, "car-0"), b"verdict")
         put_safety(mon, keys.overseer_command(RUN, "car-0"), b"forged verdict")
