@@ -233,7 +233,16 @@ def test_refused_weights_brake_the_truck_briefly_and_lfi_estop_stops_it_for_good
                 put_at = time.monotonic()
                 put_reliable(s, keys.learner_weights("hw-estop"), b"\x93garbage")
             c.wait_for_log("truck", r"watchdog tripped: weights refused", 10)
-            assert [at for at, steer, t in controller.throttle_after(put_at) if (steer, t) == (CENTRE, BRAKE) and at < put_at + 0.5]
+
+            # The controller's reader thread may not have read the brake yet when the log line is seen: wait for it,
+            # then hold it to arriving within 0.5 s of the put.
+            def braked() -> list[float]:
+                return [at for at, steer, t in controller.throttle_after(put_at) if (steer, t) == (CENTRE, BRAKE)]
+
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and not braked():
+                time.sleep(0.01)
+            assert braked() and braked()[0] < put_at + 0.5, (braked()[:1], put_at)
             assert "refused weights" in c.log("truck") and "driving on with version 1" in c.log("truck")
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and sum(t == CRUISE for _, _, t in controller.throttle_after(put_at + 0.5)) < 5:
