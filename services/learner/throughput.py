@@ -143,16 +143,21 @@ def train_throughput(
 ) -> list[dict]:
     """One `compare` row per (policy, trunk); batch 64 on the CPU and 512 on a GPU unless given."""
     batch = batch_size or (512 if resolve_device(device).type == "cuda" else 64)
-    rows = []
+    with synthetic_store() as store:
+        return [compare(store, policy, encoder, device, seconds, batch, threads) for policy in policies for encoder in encoders]
+
+
+@contextlib.contextmanager
+def synthetic_store(segments: int = 40):
+    """A temporary data set of `segments` synthetic segments, every training benchmark's input."""
     with tempfile.TemporaryDirectory() as d:
         store = SegmentStore(Path(d) / "dataset")
-        for i in range(40):
-            store.add(synthetic_segment(i))
-        for policy in policies:
-            for encoder in encoders:
-                rows.append(compare(store, policy, encoder, device, seconds, batch, threads))
-        store.close()
-    return rows
+        try:
+            for i in range(segments):
+                store.add(synthetic_segment(i))
+            yield store
+        finally:
+            store.close()
 
 
 def format_row(row: dict) -> str:
@@ -216,16 +221,8 @@ def under_load(store: SegmentStore, policy: str, load: int, seconds: float, thre
 
 def train_under_load(loads=(1, 2), seconds: float = 10.0, threads: int = 2, policies=("branched", "subgoal")) -> list[dict]:
     """One `under_load` row per (policy, number of busy processes), on the CPU, on the same synthetic data set."""
-    rows = []
-    with tempfile.TemporaryDirectory() as d:
-        store = SegmentStore(Path(d) / "dataset")
-        for i in range(40):
-            store.add(synthetic_segment(i))
-        for policy in policies:
-            for load in loads:
-                rows.append(under_load(store, policy, load, seconds, threads))
-        store.close()
-    return rows
+    with synthetic_store() as store:
+        return [under_load(store, policy, load, seconds, threads) for policy in policies for load in loads]
 
 
 def format_load_row(row: dict) -> str:
