@@ -28,6 +28,7 @@ import torch
 
 from common.models import random_shift
 from services.learner.dataset import NegativeSampling, Sampler
+from services.learner.weighting import Weighting
 
 
 @dataclass(frozen=True)
@@ -44,14 +45,16 @@ class BatchRecipe:
     """Page-locked tensors, for non-blocking copies to a GPU."""
     command_balance: float = 0.0
     """The share of the batch drawn with every command equally likely (`LearnerSettings.command_balance`)."""
+    weighting: Weighting | None = None
+    """How likely each sample class is (`LearnerSettings.sample_weights`); None: every labelled step alike."""
 
 
 def draw_batch(recipe: BatchRecipe, sampler: Sampler, rng: np.random.Generator, augment_rng: torch.Generator) -> dict[str, torch.Tensor]:
     """One batch as CPU tensors: frames uint8 (randomly shifted when ``augment_pad``), the rest as sampled."""
     if recipe.policy == "subgoal":
-        arrays = sampler.sample_subgoal(recipe.batch_size, recipe.k, rng, recipe.negatives, recipe.command_balance)
+        arrays = sampler.sample_subgoal(recipe.batch_size, recipe.k, rng, recipe.negatives, recipe.command_balance, recipe.weighting)
     else:
-        arrays = sampler.sample_branched(recipe.batch_size, rng, recipe.command_balance)
+        arrays = sampler.sample_branched(recipe.batch_size, rng, recipe.command_balance, recipe.weighting)
     out = {}
     # The sampler's key order fixes the order of the augmentation draws (t, then t+k, then r).
     for name, value in arrays.items():

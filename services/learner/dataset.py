@@ -33,7 +33,9 @@ from common.durable import HEADER, DiskFull, disk_full_at, fsync_dir, seal, writ
 from common.durable import RECORD_MAGIC as MAGIC
 from common.segment import Segment
 from services.learner.records import INDEX_NAME, LOG_NAME, LOST, Damage, Scan, scan, stored_entry
+from services.learner.sample_classes import class_weights, classify_episode, counts_of
 from services.learner.settings import NegativeSampling
+from services.learner.weighting import N_CLASSES, Weighting
 
 log = logging.getLogger(__name__)
 
@@ -445,7 +447,10 @@ class Sampler:
     policy with horizon k, when it is labelled and t + k is a step of the same
     segment (a segment's look-ahead exists for this). The random frame r of the
     triplet loss is any step of any segment, labelled or not. Batches are drawn with
-    replacement; all segments must share one observation shape [stack, H, W].
+    replacement; all segments must share one observation shape [stack, H, W]. Given a
+    `Weighting`, each eligible step is drawn with a probability in proportion to its
+    class's weight (`services.learner.sample_classes`); without one, or with a uniform
+    one, every eligible step is equally likely and the draws are those of before.
     """
 
     def __init__(self, segments: Iterable[Segment] = ()):
@@ -460,6 +465,9 @@ class Sampler:
         # in one indexing each. Frames stay in their segments: a copy would double the
         # data set's memory, and a frame stack is one contiguous slice to copy anyway.
         self._speed, self._command, self._label = _Column(np.float32), _Column(np.int64), _Column(np.float32, (2,))
+        self._class = _Column(np.int8)  # every step's `SampleClass` (or UNLABELLED), kept current per episode
+        self._members: dict[int, list[int]] = {}  # episode number -> positions of its segments
+        self._weighted: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}  # (k, weighting) -> per-index weight, its cumsum
         self._eligible: dict[int, tuple[_Column, _Column]] = {}  # k -> (segment position, t)
         for seg in segments:
             self.add(seg)
@@ -486,10 +494,26 @@ class Sampler:
         self._speed.extend(seg.speed)
         self._command.extend(seg.command)
         self._label.extend(seg.label)
+        self._class.extend(np.zeros(len(seg)))
+        members = self._members.setdefault(int(self._episodes.values[position]), [])
+        members.append(position)
+        self._classify(members)
+        self._weighted.clear()
         for k, (pos, t) in self._eligible.items():
             ts = _eligible_steps(seg, k)
             pos.extend(np.full(ts.size, position))
             t.extend(ts)
+
+    def _classify(self, members: list[int]) -> None:
+        """(Re)derive the classes of one episode's steps: a later segment can make earlier steps pre-intervention."""
+        starts = self._starts.values
+        for position, classes in zip(members, classify_episode([self._segments[p] for p in members])):
+            self._class.values[starts[position] : starts[position] + len(classes)] = classes
+
+    def class_counts(self, k: int = 0) -> np.ndarray:
+        """How many eligible (segment, t) of horizon k each `SampleClass` has."""
+        pos, t = self._index(k)
+        return counts_of(self._class.values[self._starts.values[pos.values] + t.values])
 
     def n_eligible(self, k: int = 0) -> int:
         """How many (segment, t) a batch with horizon k draws from (k = 0: the branched policy's)."""
@@ -500,18 +524,25 @@ class Sampler:
         labelled = np.concatenate([seg.label[seg.labelled, 0] for seg in self._segments]) if self._segments else np.empty(0)
         return float(labelled.var()) if labelled.size > 1 else 0.0
 
-    def sample_branched(self, batch: int, rng: np.random.Generator, balance: float = 0.0) -> dict[str, np.ndarray]:
+    def sample_branched(self, batch: int, rng: np.random.Generator, balance: float = 0.0, weighting: Weighting | None = None) -> dict[str, np.ndarray]:
         """A batch for the branched policy.
 
         frames_t uint8 [B, S, H, W], speed_t float32 [B], command_t int64 [B],
         label_t float32 [B, 2]; segment, t int64 [B] say where each sample came from
         (the segment's position in insertion order, and its step index in it).
-        `balance`: the share of the batch drawn with every command present equally likely.
+        `balance`: the share of the batch drawn with every command present equally likely;
+        `weighting`: how likely each sample class is (see the class docstring).
         """
-        return self._branched_at(*self._draw(batch, 0, rng, balance))
+        return self._branched_at(*self._draw(batch, 0, rng, balance, weighting))
 
     def sample_subgoal(
-        self, batch: int, k: int, rng: np.random.Generator, negatives: NegativeSampling | str = NegativeSampling.NEAR, balance: float = 0.0
+        self,
+        batch: int,
+        k: int,
+        rng: np.random.Generator,
+        negatives: NegativeSampling | str = NegativeSampling.NEAR,
+        balance: float = 0.0,
+        weighting: Weighting | None = None,
     ) -> dict[str, np.ndarray]:
         """`sample_branched`'s arrays for t with t + k in the segment, plus o_{t+k} and a random o_r.
 
@@ -521,7 +552,7 @@ class Sampler:
         """
         if not _is_int(k) or k < 1:
             raise ValueError(f"sub-goal horizon k must be an integer >= 1, got {k!r}")
-        pos, t = self._draw(batch, k, rng, balance)
+        pos, t = self._draw(batch, k, rng, balance, weighting)
         out = self._branched_at(pos, t)
         out.update(self._gather(pos, t + k, "tk"))
         r_pos, r_t = self._draw_negatives(pos, t + k, rng, negative_radius(negatives, k))
@@ -564,7 +595,7 @@ class Sampler:
             self._eligible[k] = (pos, t)
         return self._eligible[k]
 
-    def _draw(self, batch: int, k: int, rng: np.random.Generator, balance: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    def _draw(self, batch: int, k: int, rng: np.random.Generator, balance: float = 0.0, weighting: Weighting | None = None) -> tuple[np.ndarray, np.ndarray]:
         if not _is_int(batch) or batch < 1:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         pos, t = self._index(k)
@@ -572,10 +603,27 @@ class Sampler:
             need = "labelled steps" if k == 0 else f"labelled steps t with t + {k} inside their segment"
             raise NothingToSample(f"no {need} among {len(self._segments)} segments ({self._n_steps} steps)")
         balanced = int(round(balance * batch))
-        j = rng.integers(0, len(t), size=batch - balanced)
+        if weighting is None or weighting.uniform:
+            j = rng.integers(0, len(t), size=batch - balanced)
+            if balanced:
+                j = np.concatenate([j, self._balanced(pos.values, t.values, balanced, rng)])
+            return pos.values[j], t.values[j]
+        weight, cumulative = self._weights(k, weighting)
+        j = _draw_weighted(cumulative, batch - balanced, rng)
         if balanced:
-            j = np.concatenate([j, self._balanced(pos.values, t.values, balanced, rng)])
+            j = np.concatenate([j, self._balanced_weighted(pos.values, t.values, weight, balanced, rng)])
         return pos.values[j], t.values[j]
+
+    def _weights(self, k: int, weighting: Weighting) -> tuple[np.ndarray, np.ndarray]:
+        """Each eligible index's weight under `weighting` for the data set as it is, and their running sum."""
+        key = (k, weighting.name)
+        if key not in self._weighted:
+            pos, t = self._index(k)
+            classes = self._class.values[self._starts.values[pos.values] + t.values].astype(np.int64)
+            per_class = class_weights(weighting, np.bincount(classes, minlength=N_CLASSES))
+            weight = per_class[classes]
+            self._weighted[key] = (weight, np.cumsum(weight))
+        return self._weighted[key]
 
     def _balanced(self, pos: np.ndarray, t: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
         """`n` indices into the eligible (pos, t): a command drawn uniformly among those present, then one of its steps."""
@@ -585,6 +633,19 @@ class Sampler:
         order = np.argsort(commands, kind="stable")  # the eligible indices grouped by command, in the order of `present`
         firsts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         return order[firsts[which] + (rng.random(n) * counts[which]).astype(np.int64)]
+
+    def _balanced_weighted(self, pos: np.ndarray, t: np.ndarray, weight: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """`_balanced` with each command's steps drawn in proportion to their weights (commands whose steps all weigh 0 left out)."""
+        commands = self._command.values[self._starts.values[pos] + t]
+        present = [c for c in np.unique(commands) if weight[commands == c].sum() > 0]
+        which = rng.integers(0, len(present), size=n)
+        out = np.empty(n, dtype=np.int64)
+        for i, c in enumerate(present):
+            rows = np.flatnonzero(which == i)
+            if rows.size:
+                members = np.flatnonzero(commands == c)
+                out[rows] = members[_draw_weighted(np.cumsum(weight[members]), rows.size, rng)]
+        return out
 
     def _gather(self, pos: np.ndarray, t: np.ndarray, suffix: str) -> dict[str, np.ndarray]:
         assert self._shape is not None, "sampling needs a segment, which sets the shape"
@@ -597,6 +658,11 @@ class Sampler:
 
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _draw_weighted(cumulative: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """`n` indices drawn with replacement, each in proportion to its weight (`cumulative`: the weights' running sum)."""
+    return np.minimum(np.searchsorted(cumulative, rng.random(n) * cumulative[-1], side="right"), len(cumulative) - 1)
 
 
 def _eligible_steps(seg: Segment, k: int) -> np.ndarray:

@@ -22,7 +22,11 @@ One stored segment is one episode, in the order the store holds them. Per step:
 ([speed m/s]), ``action`` (the executed [steer, brake]), ``complementary_info.is_intervention``
 (1.0 where the overseer's expert drove: the flag LeRobot's human-in-the-loop tools
 read), ``command`` (c_t), ``driver`` (0 policy, 1 expert), ``label`` (the training
-target, meaningful where ``labelled``), ``labelled``, ``backtracked``, ``policy_version``,
+target, meaningful where ``labelled``), ``labelled``, ``backtracked``, ``sample_class`` (where the
+label came from, services/learner/sample_classes.py: 0 demonstration, 1 intervention,
+2 pre-intervention, 3 backtracked, 4 post-intervention, 5 policy, −1 unlabelled; info.json's
+``lfi/sample_classes`` names them and gives each weighting preset's weight per class, so
+another library can re-weight the same data), ``policy_version``,
 ``episode_step`` (the step number in the actor's episode), ``sim_time`` and ``distance``
 (since the actor's episode start), and LeRobot's ``timestamp`` (frame_index / fps),
 ``frame_index``, ``episode_index``, ``index`` and ``task_index`` (the command; its name
@@ -54,6 +58,8 @@ from common.driving import DRIVER_EXPERT
 from common.segment import Segment
 from common.settings import CONFIG_NAME, load_toml
 from services.learner.dataset import DatasetError, SegmentStore
+from services.learner.sample_classes import UNLABELLED, classify_all, counts_of, weights_table
+from services.learner.weighting import CLASS_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +84,7 @@ STEP_FEATURES: dict[str, tuple[str, tuple[int, ...], list[str] | None]] = {
     "label": ("float32", (2,), ["steer", "brake"]),
     "labelled": ("bool", (1,), None),
     "backtracked": ("bool", (1,), None),
+    "sample_class": ("int64", (1,), None),
     "policy_version": ("int64", (1,), None),
     "episode_step": ("int64", (1,), None),
     "sim_time": ("float64", (1,), None),
@@ -174,8 +181,8 @@ def command_names(run_dir: Path, segments: list[Segment]) -> tuple[str, ...]:
 # -- one segment as columns ---------------------------------------------------------------
 
 
-def step_columns(seg: Segment, episode_index: int, first_index: int, fps: int) -> dict[str, np.ndarray]:
-    """The per-step columns of one segment (all of `STEP_FEATURES`), as numpy arrays."""
+def step_columns(seg: Segment, episode_index: int, first_index: int, fps: int, classes: np.ndarray) -> dict[str, np.ndarray]:
+    """The per-step columns of one segment (all of `STEP_FEATURES`), as numpy arrays; `classes`: its steps' sample classes."""
     n = len(seg)
     frame_index = np.arange(n, dtype=np.int64)
     command = seg.command.astype(np.int64)
@@ -188,6 +195,7 @@ def step_columns(seg: Segment, episode_index: int, first_index: int, fps: int) -
         "label": seg.label,
         "labelled": seg.labelled,
         "backtracked": seg.backtracked,
+        "sample_class": classes.astype(np.int64),
         "policy_version": seg.policy_version,
         "episode_step": seg.steps,
         "sim_time": seg.sim_time,
@@ -341,8 +349,8 @@ class DataFiles:
 def _episodes(segments: list[Segment], names: tuple[str, ...], fps: int) -> Iterator[tuple[Segment, int, int, dict, list[str]]]:
     """(segment, episode_index, first global index, its step columns, its tasks) in store order."""
     first = 0
-    for episode_index, seg in enumerate(segments):
-        columns = step_columns(seg, episode_index, first, fps)
+    for episode_index, (seg, classes) in enumerate(zip(segments, classify_all(segments))):
+        columns = step_columns(seg, episode_index, first, fps, classes)
         tasks = [names[c] for c in sorted(set(columns["command"].tolist()))]
         yield seg, episode_index, first, columns, tasks
         first += len(seg)
@@ -365,6 +373,7 @@ def write_lerobot(segments: list[Segment], root: Path, fps: int, names: tuple[st
     write_tasks(root / "meta" / "tasks.parquet", names)
     hw = segments[0].frames.shape[1:]
     info = lerobot_info(fps, hw, names, robot_type, episodes=len(rows), frames=sum(len(s) for s in segments))
+    info["lfi/sample_classes"] = sample_class_info(segments)
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
     (root / "meta" / "stats.json").write_text(json.dumps(stats.result(), indent=4) + "\n")
 
@@ -390,6 +399,17 @@ def lerobot_info(fps: int, hw: tuple[int, int], names: tuple[str, ...], robot_ty
     }
 
 
+def sample_class_info(segments: list[Segment]) -> dict:
+    """What the ``sample_class`` column's values mean, and each weighting preset's weight per class on this data."""
+    classes = np.concatenate(classify_all(segments))
+    return {
+        "names": list(CLASS_NAMES),
+        "unlabelled": UNLABELLED,
+        "counts": dict(zip(CLASS_NAMES, counts_of(classes).tolist())),
+        "weights": weights_table(classes),
+    }
+
+
 def write_tasks(path: Path, names: tuple[str, ...]) -> None:
     """meta/tasks.parquet: the task strings as the index of a ``task_index`` column.
 
@@ -412,7 +432,9 @@ def write_tasks(path: Path, names: tuple[str, ...]) -> None:
 def write_parquet(segments: list[Segment], root: Path, fps: int, names: tuple[str, ...]) -> None:
     """steps.parquet (one row group per segment, raw pixels) and segments.parquet."""
     hw = segments[0].frames.shape[1:]
-    meta = {"lfi": json.dumps({"frame_shape": list(hw), "fps": fps, "commands": list(names), "features": lerobot_info(fps, hw, names, None, 0, 0)["features"]})}
+    features = lerobot_info(fps, hw, names, None, 0, 0)["features"]
+    lfi = {"frame_shape": list(hw), "fps": fps, "commands": list(names), "features": features, "sample_classes": sample_class_info(segments)}
+    meta = {"lfi": json.dumps(lfi)}
     writer, rows = None, []
     try:
         for seg, episode_index, first, columns, tasks in _episodes(segments, names, fps):

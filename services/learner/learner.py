@@ -53,7 +53,9 @@ from services.learner.device import (
     resolve_device,
     resolve_precision,
 )
+from services.learner.sample_classes import describe
 from services.learner.settings import LearnerSettings
+from services.learner.weighting import parse_weighting
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +85,14 @@ class Learner:
         self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.optimizer = adam(self.model.parameters(), s.lr)
         self.recipe = BatchRecipe(
-            s.policy, s.batch_size, s.k, s.augment_pad, s.negatives, pin_memory=self.device.type == "cuda", command_balance=s.command_balance
+            s.policy,
+            s.batch_size,
+            s.k,
+            s.augment_pad,
+            s.negatives,
+            pin_memory=self.device.type == "cuda",
+            command_balance=s.command_balance,
+            weighting=parse_weighting(s.sample_weights),
         )
         self.prefetch = prefetch_depth(s.prefetch, self.device)
         log.info("learner trains on %s in %s", self.device, precision_name(self.dtype))
@@ -238,6 +247,9 @@ class Learner:
             return False
         self.sampler, self._sampler_stale = canonical_sampler(self.store), False
         self._steer_weight = None
+        weighting = self.recipe.weighting
+        if weighting is not None and not weighting.uniform:
+            log.info("%s", describe(weighting, self.sampler.class_counts(self.settings.k if self.settings.policy == "subgoal" else 0)))
         return True
 
     @property

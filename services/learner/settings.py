@@ -35,6 +35,7 @@ from common.policy_kind import PolicyKind
 from common.settings import ADVANCED, BUS, HIDDEN, LEARNING, RUN, WORLD, flag, only, panel, without
 from common.world import WorldSettings
 from services.learner.device_choices import Device, Precision
+from services.learner.weighting import parse_weighting
 
 BUS_RUN = "default"
 """The run every service on the bus joins when no --run names one."""
@@ -79,6 +80,12 @@ class LearnerSettings:
     command_balance: float = field(default=0.5, metadata=panel(ADVANCED))
     """The share of each batch drawn with every command equally likely (then a step of that command uniformly);
     the rest uniformly over all steps. Lane changes are ~3 % of the highway's steps each; 0: uniform (the paper)."""
+    sample_weights: str = field(default="uniform", metadata=panel(ADVANCED))
+    """How likely each sample class is drawn (services/learner/sample_classes.py): uniform (every labelled step alike,
+    the paper's), iwr (interventions half of every batch, Mandlekar et al. 2020), sirius (demonstrations keep their
+    share, interventions 50 %, the 0.75 s of policy steps before a takeover 0.2 %, the rest the policy's other steps;
+    Liu et al. 2023), or class=weight,... with classes demonstration, intervention, pre_intervention, backtracked,
+    post_intervention, policy (relative weights per sample; a class left out weighs 1)."""
     augment_pad: int = field(default=0, metadata=panel(ADVANCED))
     """Random-shift augmentation, pixels (0 turns it off; this project's default before: 4, which is ±1 m across
     the road at 4 px/m, more than the offsets the expert steers by)."""
@@ -114,6 +121,7 @@ class LearnerSettings:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if not self.steer_weight >= 0:
             raise ValueError(f"steer_weight must be positive, or 0 for one over the labels' variance, got {self.steer_weight}")
+        parse_weighting(self.sample_weights)  # a ValueError naming the presets and classes
         if not 0.0 <= self.command_balance <= 1.0:
             raise ValueError(f"command_balance must be a share in [0, 1], got {self.command_balance}")
 

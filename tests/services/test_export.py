@@ -76,6 +76,7 @@ def expected_columns(seg, episode_index, first):
         "label": seg.label,
         "labelled": seg.labelled,
         "backtracked": seg.backtracked,
+        "sample_class": expected_classes(seg),
         "policy_version": seg.policy_version,
         "episode_step": seg.steps,
         "sim_time": seg.sim_time,
@@ -86,6 +87,15 @@ def expected_columns(seg, episode_index, first):
         "index": first + np.arange(n),
         "task_index": seg.command,
     }
+
+
+def expected_classes(seg):
+    """The run's two modes, by hand: iteration 0's demonstrations (0), and LbB's intervention (1), backtracked (3) and post-intervention (4) steps."""
+    if seg.mode == "demo":
+        assert (seg.driver == DRIVER_EXPERT).all()
+        return np.where(seg.labelled, 0, -1)
+    assert seg.mode == "lbb"
+    return np.where(~seg.labelled, -1, np.where(seg.backtracked, 3, np.where(seg.driver == DRIVER_EXPERT, 1, 4)))
 
 
 def check_steps(table, segments, frames_of):
@@ -116,6 +126,10 @@ def test_lerobot_export_holds_every_step_of_a_real_run(run_dir, stored, tmp_path
     assert info["codebase_version"] == "v3.0" and info["fps"] == FPS and info["robot_type"] == "highway"
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (len(segments), data.num_rows, 3)
     assert set(info["features"]) == set(data.column_names)
+    classes = info["lfi/sample_classes"]
+    assert classes["names"][:2] == ["demonstration", "intervention"] and classes["unlabelled"] == -1
+    assert sum(classes["counts"].values()) == n_labelled and classes["counts"]["backtracked"] == int(sum(s.backtracked.sum() for s in segments))
+    assert classes["weights"]["uniform"]["demonstration"] == 1.0 and set(classes["weights"]) == {"uniform", "iwr", "sirius"}
     image = info["features"]["observation.images.front"]
     assert image == {"dtype": "image", "shape": [84, 84, 1], "names": ["height", "width", "channels"]}
     for name, ft in info["features"].items():
