@@ -11,7 +11,7 @@ from common.driving import DRIVER_EXPERT as E
 from common.driving import DRIVER_POLICY as P
 from common.metrics import RolloutMetrics
 from services.lab.experiments.evaluate import episode_numbers, pooled
-from services.lab.experiments.report import Measure, build_report, fmt, load_sweep
+from services.lab.experiments.report import Measure, build_report, fmt, load_sweep, load_sweeps
 from services.lab.experiments.report_files import write_report
 from services.lab.experiments.report_md import markdown
 from services.lab.experiments.stats import alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, t_quantile_975, warning_labels
@@ -312,3 +312,20 @@ def test_the_test_bank_section_pairs_versions_and_combinations_beside_the_refere
     assert "| subgoal | 0.50 [0.50, 0.50] | 0.50 [0.50, 0.50] |" in md  # lane changes completed
     assert "| subgoal | 1.5 [-4.9, 7.9] | 1.5 [-4.9, 7.9] |" in md  # brake-caused takeovers: 2 and 1 at iteration 0, 1 and 2 at 1
     assert f"| subgoal | 1 | {fmt(distance)} (n=2) |" in md and f"| branched − subgoal | 1 | {fmt(by_episode)} (n=4) |" in md
+
+
+def test_two_sweeps_pair_across_each_other_on_the_same_bank_only(tmp_path):
+    # Sweep "old": lbb, seeds 0 and 1. Sweep "new": lbb again (another setting, same grid), seed 0
+    # on the same bank and seed 1 on another one: only seed 0 may pair.
+    for sweep, finals in {"old": ([300.0, 100.0], [200.0, 200.0]), "new": ([400.0, 300.0], [900.0, 900.0])}.items():
+        for seed, final in enumerate(finals):
+            key = "bank2" if (sweep, seed) == ("new", 1) else "bank1"
+            lines = [_banked(_line(0, 10.0), [100.0, 100.0], [0, 0], key), _banked(_line(1, 10.0), final, [0, 0], key)]
+            _cell(tmp_path / sweep, f"lbb-s{seed}", {"collect": "lbb", "seed": str(seed)}, lines)
+    report = build_report(load_sweeps([tmp_path / "old", tmp_path / "new"]), Measure.PAPER, "old")
+    assert sorted(report.groups) == ["new/lbb", "old/lbb"]
+    ((a, b, at, by_episode, by_seed),) = report.bank.pairs
+    assert (a, b, at) == ("old/lbb", "new/lbb", 1)
+    # seed 0 only, per episode: 300 − 400, 100 − 300
+    assert by_episode.n == 2 and by_episode.mean == pytest.approx(-150.0) and by_seed.n == 1
+    assert load_sweeps([tmp_path / "old"])[0].group() == "lbb"  # one sweep: names as before

@@ -30,6 +30,7 @@ report_md.py (the markdown), figures.py (the PNGs) and report_files.py (the file
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -72,14 +73,24 @@ class CellData:
     """Each axis's value in this cell, as given on the command line."""
     lines: list[dict]
     policy_hz: float
+    sweep: str = ""
+    """Set where a report joins several sweeps: the group names then begin with it (``l3y/lbb``)."""
 
     def group(self) -> str:
         """The cell's name without its seed: cells that differ only in the seed form a group."""
         parts = [label(a, self.values[a]) for a in self.axes if a != SEED]
-        return "-".join(parts) or "all"
+        name = "-".join(parts) or "all"
+        return f"{self.sweep}/{name}" if self.sweep else name
 
     def value(self, axis: str) -> str | None:
         return self.values.get(axis)
+
+
+def load_sweeps(sweep_dirs: list[Path]) -> list[CellData]:
+    """`load_sweep` of each; with more than one, every group is named after its sweep (cells of one bank pair across them)."""
+    if len(sweep_dirs) == 1:
+        return load_sweep(sweep_dirs[0])
+    return [dataclasses.replace(c, sweep=d.name) for d in sweep_dirs for c in load_sweep(d)]
 
 
 def load_sweep(sweep_dir: Path) -> list[CellData]:
@@ -263,7 +274,9 @@ def bank_comparison(groups: dict[str, list[CellData]], measure: Measure) -> Bank
             if not matched:
                 continue
             at = min(min(banked(ca), banked(cb)) for ca, cb in matched) - 1
-            matched = [(ca, cb) for ca, cb in matched if ca.lines[at]["bank_episodes"] == cb.lines[at]["bank_episodes"]]
+            matched = [(ca, cb) for ca, cb in matched if same_bank(ca.lines[at], cb.lines[at])]
+            if not matched:
+                continue
             la, lb = [ca.lines[at] for ca, _ in matched], [cb.lines[at] for _, cb in matched]
             da = [d for line in la for d in bank_episode_distances(line, measure)]
             db = [d for line in lb for d in bank_episode_distances(line, measure)]
@@ -275,6 +288,11 @@ def bank_comparison(groups: dict[str, list[CellData]], measure: Measure) -> Bank
             if key not in references:
                 references[key] = read_references(c.run_dir.parent).get(key, {}).get("drivers", {})
     return BankComparison(progress, pairs, references)
+
+
+def same_bank(a: dict, b: dict) -> bool:
+    """Two versions scored on the same test episodes: the same bank (its key) and as many of them."""
+    return a.get("bank_key") == b.get("bank_key") and a["bank_episodes"] == b["bank_episodes"]
 
 
 def cell_steps(cell: CellData) -> list[dict[str, np.ndarray]]:

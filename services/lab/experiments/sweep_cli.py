@@ -90,6 +90,13 @@ def report_command(
     sweep: Annotated[str, typer.Argument(help="The sweep's name (its cells are in <runs-dir>/<sweep>/).")],
     runs_dir: Annotated[str, typer.Option(help="Where runs are written.")] = "runs",
     out: Annotated[str | None, typer.Option(help="Where the report goes (default: <runs-dir>/<sweep>/report).")] = None,
+    with_sweeps: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--with",
+            help="Another sweep to report beside it (repeatable): groups are then named sweep/group, and cells of one seed and test bank pair across sweeps.",
+        ),
+    ] = None,
     metric: Annotated[
         MetricChoice,
         typer.Option(help="interventions-and-failures: a failure past the overseer ends a stretch (default); interventions: the paper's, failures free."),
@@ -99,12 +106,13 @@ def report_command(
     from pathlib import Path
 
     from common import keys
-    from services.lab.experiments.report import Measure, build_report, load_sweep
+    from services.lab.experiments.report import Measure, build_report, load_sweeps
     from services.lab.experiments.report_files import write_report
 
     sweep_dir = Path(runs_dir) / sweep
     try:
-        cells = load_sweep(Path(runs_dir) / keys.validate_name(sweep, "sweep"))
+        names = [keys.validate_name(name, "sweep") for name in [sweep, *(with_sweeps or [])]]
+        cells = load_sweeps([Path(runs_dir) / name for name in names])
     except (FileNotFoundError, keys.KeyNameError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from e
