@@ -79,6 +79,14 @@ def _classify(seg: Segment, demonstration: bool, takeovers: np.ndarray, window: 
     return out
 
 
+def expert_labels(seg: Segment) -> int:
+    """How many of the segment's labels took the expert: the steps it drove (demonstrations, interventions), and
+    in ``dagger`` the policy's steps it labelled with its opinion. Backtracked and post-intervention labels are
+    derived from the expert's takeover or the policy's own action, so they cost the expert nothing more."""
+    asked = (seg.driver == DRIVER_EXPERT) | (seg.mode == "dagger")
+    return int((seg.labelled & asked).sum())
+
+
 def classify_all(segments: Sequence[Segment], pre_intervention_steps: int = PRE_INTERVENTION_STEPS) -> list[np.ndarray]:
     """`classify_episode` over a data set's segments, grouped by (actor, episode); in the order given."""
     groups: dict[tuple[str, int], list[int]] = {}

@@ -64,6 +64,8 @@ def test_tiny_run_writes_results_and_is_reproducible(tmp_path):
     assert (run_dir / "checkpoints" / "latest.pt").exists()
     assert a[0]["sim_time"] == pytest.approx(15.0) and a[0]["frames_added"] > 0
     assert a[1]["dataset_frames"] == a[0]["dataset_frames"] + a[1]["frames_added"]
+    # LbB keeps every step the expert drove, and labels more than those (the backtracked and post-intervention steps)
+    assert all(line["expert_frames"] == line["takeover_steps"] <= line["frames_added"] for line in a)
     assert set(a[1]["losses"]) == {"loss", "bottom_subgoal", "bottom_goal", "triplet"}
     assert a[1]["d_plus"] >= 0 and a[1]["d_minus"] >= 0
     # what the report reads: each drive's steps and each round's loss curve

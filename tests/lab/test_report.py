@@ -11,7 +11,7 @@ from common.driving import DRIVER_EXPERT as E
 from common.driving import DRIVER_POLICY as P
 from common.metrics import RolloutMetrics
 from services.lab.experiments.evaluate import episode_numbers, pooled
-from services.lab.experiments.report import Measure, build_report, fmt, load_sweep, load_sweeps
+from services.lab.experiments.report import Measure, build_report, count_expert_frames, fmt, load_sweep, load_sweeps
 from services.lab.experiments.report_files import write_report
 from services.lab.experiments.report_md import markdown
 from services.lab.experiments.stats import alarm_threshold, lead_times, mean_interval, mean_variance, paired_interval, roc_auc, t_quantile_975, warning_labels
@@ -329,3 +329,13 @@ def test_two_sweeps_pair_across_each_other_on_the_same_bank_only(tmp_path):
     # seed 0 only, per episode: 300 − 400, 100 − 300
     assert by_episode.n == 2 and by_episode.mean == pytest.approx(-150.0) and by_seed.n == 1
     assert load_sweeps([tmp_path / "old"])[0].group() == "lbb"  # one sweep: names as before
+
+
+def test_expert_frames_are_counted_where_a_run_did_not_record_them():
+    lines = [{"dataset_frames": 950, "frames_added": 50, "takeover_steps": 20}, {"frames_added": 60, "takeover_steps": 30}, {"expert_frames": 7}]
+    count_expert_frames(lines, "lbb")
+    assert [x["expert_frames"] for x in lines] == [20, 30, 7]
+    assert [x["expert_frames_trained"] for x in lines] == [900, 920, 950]  # the 900 demonstrations, then each drive's
+    dagger = [{"dataset_frames": 1350, "frames_added": 450, "takeover_steps": 20}, {"frames_added": 450, "takeover_steps": 0}]
+    count_expert_frames(dagger, "dagger")
+    assert [x["expert_frames_trained"] for x in dagger] == [900, 1350]

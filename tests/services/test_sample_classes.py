@@ -13,7 +13,7 @@ from factories import learner_segment
 from services.actor.backtracker import Backtracker, Step
 from services.learner.dataset import Sampler, SegmentStore
 from services.learner.learner import Learner
-from services.learner.sample_classes import UNLABELLED, class_weights, classify_all, classify_episode, counts_of, weights_table
+from services.learner.sample_classes import UNLABELLED, class_weights, classify_all, classify_episode, counts_of, expert_labels, weights_table
 from services.learner.settings import LearnerSettings
 from services.learner.weighting import CLASS_NAMES, WEIGHTINGS, SampleClass, parse_weighting
 
@@ -75,6 +75,13 @@ def test_col_keeps_interventions_and_dagger_labels_policy_steps():
     got = by_step(segs, classify_episode(segs))
     assert [got[s] for s in (9, 10, 12, 13)] == [P, INT, INT, P]  # dagger marks no pre-intervention: its labels are the expert's
     assert len(got) == 31
+
+
+def test_expert_labels_count_what_the_expert_drove_or_labelled():
+    drivers = "p" * 10 + "eee" + "p" * 18
+    assert sum(expert_labels(s) for s in cut(drivers, "lbb")) == 3  # the backtracked and post steps cost the expert nothing
+    assert sum(expert_labels(s) for s in cut(drivers, "demo")) == 3
+    assert sum(expert_labels(s) for s in cut(drivers, "dagger")) == 31  # its opinion at every step
 
 
 def test_classify_all_groups_by_episode():

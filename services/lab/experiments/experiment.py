@@ -53,6 +53,7 @@ from services.lab.experiments.recording import LossLog, StepLog
 from services.learner.dataset import SegmentStore
 from services.learner.learner import Learner
 from services.learner.run import append_metrics, iteration_line, read_metrics, store_frames
+from services.learner.sample_classes import expert_labels
 from services.learner.settings import ExperimentSettings
 from services.overseer.overseer import Overseer
 
@@ -178,7 +179,8 @@ def run_iteration(s: ExperimentSettings, learner: Learner, iteration: int) -> di
         metrics.takeovers,
         frames_added,
     )
-    return iteration_line(iteration, version, metrics, frames_added, kept.segments, learner, time.perf_counter() - start)
+    line = iteration_line(iteration, version, metrics, frames_added, kept.segments, learner, time.perf_counter() - start)
+    return line | {"expert_frames": kept.expert_frames}
 
 
 def bank_score(s: ExperimentSettings, learner: Learner, iteration: int) -> dict:
@@ -202,11 +204,12 @@ class Kept:
     produced (stored now, or already stored by the interrupted drive a resumed run repeats)."""
 
     def __init__(self, learner: Learner):
-        self.learner, self.segments, self.frames = learner, 0, 0
+        self.learner, self.segments, self.frames, self.expert_frames = learner, 0, 0, 0
 
     def __call__(self, segment) -> None:
         self.segments += 1
         self.frames += segment.n_labelled
+        self.expert_frames += expert_labels(segment)
         self.learner.add(segment)
 
 

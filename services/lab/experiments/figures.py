@@ -29,7 +29,7 @@ def draw_all(report: Report, out: Path) -> list[Path]:
         per_iteration_figure(report, ["distance_m", "time_s"], out / "accuracy.png", "Accuracy"),
         per_iteration_figure(report, ["frames_added", "failures"], out / "data.png", "Data efficiency and failures past the overseer"),
     ]
-    for path in (losses_figure(report, out / "losses.png"), warning_figure(report, out / "warning.png")):
+    for path in (losses_figure(report, out / "losses.png"), warning_figure(report, out / "warning.png"), efficiency_figure(report, out / "efficiency.png")):
         if path is not None:
             paths.append(path)
     for axis, name, title, _ in SWEPT_AXES:
@@ -58,6 +58,22 @@ def per_iteration_figure(report: Report, quantities: list[str], path: Path, titl
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.suptitle(f"{title} ({report.sweep}; mean and 95 % t-interval over seeds; measure: {report.measure.value})", fontsize=10)
+    return _save(fig, path)
+
+
+def efficiency_figure(report: Report, path: Path) -> Path | None:
+    """The bank distance of each version against the expert frames it was trained on (the paper's second figure); None without a bank."""
+    if report.bank is None:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for g, intervals in report.series["bank_distance_m"].items():
+        xs = [iv.mean for iv in report.series["expert_frames_trained"][g][: len(intervals)]]
+        _band(ax, xs, intervals, g)
+    ax.set_xlabel(QUANTITIES["expert_frames_trained"][0])
+    ax.set_ylabel(QUANTITIES["bank_distance_m"][0])
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle(f"Data efficiency ({report.sweep}; a point per version, mean and 95 % t-interval over seeds)", fontsize=10)
     return _save(fig, path)
 
 

@@ -105,10 +105,25 @@ def load_sweep(sweep_dir: Path) -> list[CellData]:
         values = {key(name): value for name, value in cell["assignments"]}
         axes = [key(name) for name in cell.get("axes", [])]  # by dotted key (an older cell.json: as given)
         hz = cell["settings"]["world"]["policy_hz"] if cell["settings"]["backend"] == "highway" else 5.0
+        count_expert_frames(lines, cell["settings"].get("collect"))
         cells.append(CellData(cell["name"], run_dir, axes, {a: values[a] for a in axes}, lines, float(hz)))
     if not cells:
         raise FileNotFoundError(f"{sweep_dir}: no cell with metrics (is it a sweep's folder? `lfi sweep` writes runs/<sweep>/<cell>/)")
     return cells
+
+
+def count_expert_frames(lines: list[dict], collect: str | None) -> None:
+    """Give each line `expert_frames` (the labels its drive took from the expert) where the run did not record it,
+    and `expert_frames_trained` (those the version was trained on: iteration 0's demonstrations, then every earlier
+    drive's). Before the experiment counted them: the takeover steps, or in dagger and lfd every frame kept."""
+    if not lines:
+        return
+    total = lines[0].get("dataset_frames", 0) - lines[0].get("frames_added", 0)  # the demonstrations
+    for line in lines:
+        if "expert_frames" not in line:
+            line["expert_frames"] = line.get("frames_added", 0) if collect in ("dagger", "lfd") else line.get("takeover_steps", 0)
+        line["expert_frames_trained"] = total
+        total += line["expert_frames"]
 
 
 # -- what one line says --------------------------------------------------------------
@@ -177,6 +192,8 @@ QUANTITIES = {
     "takeovers": ("takeovers", lambda line, _m: float(line["takeovers"])),
     "failures": ("failures past the overseer", lambda line, _m: float(failures(line))),
     "frames_per_intervention": ("frames per intervention", lambda line, _m: frames_per_intervention(line)),
+    "expert_frames": ("expert frames added (labels the expert gave: its driving, DAgger's opinions)", lambda line, _m: float(line["expert_frames"])),
+    "expert_frames_trained": ("expert frames the version was trained on (demonstrations included)", lambda line, _m: float(line["expert_frames_trained"])),
     "bank_distance_m": ("distance without intervention on the test bank, m", bank_distance),
     "bank_per_km": ("interventions per km on the test bank", bank_per_km),
     "bank_steer_takeovers": ("takeovers on the test bank for the steering (p_c's departure)", bank_cause("departure")),

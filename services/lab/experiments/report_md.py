@@ -85,6 +85,11 @@ def accuracy(report: Report) -> list[str]:
 def data_efficiency(report: Report) -> list[str]:
     out = ["## Data efficiency", "", "### Labelled frames added per iteration", ""] + iteration_table(report, "frames_added", 0)
     out += ["### Takeovers per iteration", ""] + iteration_table(report, "takeovers", 1)
+    out += ["### Expert frames added per iteration", "", "Labels the expert gave: the steps it drove, and DAgger's opinions at the policy's steps.", ""]
+    out += iteration_table(report, "expert_frames", 0)
+    trained = "Iteration 0's demonstrations, then every earlier drive's expert frames ([efficiency.png](efficiency.png): the bank distance against it)."
+    out += ["### Expert frames each version was trained on", "", trained, ""]
+    out += iteration_table(report, "expert_frames_trained", 0)
     out += [
         "### Frames per intervention",
         "",
