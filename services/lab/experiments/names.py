@@ -26,7 +26,7 @@ from common.oversight import overseer_profile
 from common.settings import SettingsError, build, leaf_named
 from services.learner.settings import ExperimentSettings
 
-BARE_LABELS = ("policy", "collect", "world.scenario", "backend", "truck_scenario", "learner.negatives")
+BARE_LABELS = ("policy", "collect", "world.scenario", "backend", "truck_scenario", "learner.negatives", "learner.sample_weights")
 """Settings whose value alone labels a cell (``subgoal``, ``lbb``)."""
 LABEL_PREFIXES = {"seed": "s", "k": "k", "overseer.delay.seconds": "d", "world.policy_hz": "hz", "world.traffic": "t"}
 """Short prefixes of some others (``s0``, ``k5``, ``d0.5``); any other is prefixed by its option name."""
