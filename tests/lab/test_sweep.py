@@ -253,3 +253,20 @@ def test_two_slurm_array_tasks_run_their_shards_into_one_sweep_and_report_it_who
     # every number over both tasks' seeds (the test bank's quantities have none: these cells skip the bank)
     counts = [(line.split(",")[2], line.split(",")[4]) for line in table[1:]]
     assert {n for q, n in counts if not q.startswith("bank")} == {"2"} and {n for q, n in counts if q.startswith("bank")} <= {"0"}
+
+
+def test_a_cell_begun_before_a_setting_existed_resumes_at_its_default_only(tmp_path):
+    # A cell.json written by code that had no learner.sample_weights (the setting came later, its default the old behaviour).
+    cell = Cell("branched-s0", (("policy", "branched"), ("seed", "0")))
+    settings = cell_settings("sw", str(tmp_path), cell, threads=1)
+    prepare_cell(settings, cell)
+    path = settings.run_dir / "cell.json"
+    held = json.loads(path.read_text())
+    del held["settings"]["learner"]["sample_weights"]
+    path.write_text(json.dumps(held))
+    assert prepare_cell(settings, cell) == "new"
+    assert json.loads(path.read_text())["settings"]["learner"]["sample_weights"] == "uniform"  # written as it now is
+    path.write_text(json.dumps(held))
+    other = Cell("branched-s0", (("policy", "branched"), ("seed", "0"), ("learner.sample_weights", "iwr")))
+    with pytest.raises(SettingsError, match=r"learner.sample_weights: None -> 'iwr'"):
+        prepare_cell(cell_settings("sw", str(tmp_path), other, threads=1), other)

@@ -202,8 +202,8 @@ def prepare_cell(settings: ExperimentSettings, cell: Cell) -> str:
     }
     if path.exists():
         held = json.loads(path.read_text())
-        if held["settings"] != wanted["settings"]:
-            diff = sorted(_differences(held["settings"], wanted["settings"]))
+        diff = sorted(_differences(held["settings"], wanted["settings"], identity(ExperimentSettings())))
+        if diff:
             raise SettingsError(f"{settings.run_dir} holds a cell with other settings ({', '.join(diff)}); use another sweep name or the old settings")
         if held["threads"] != settings.learner.threads and cell_state(settings) == "started":
             log.warning(
@@ -219,10 +219,19 @@ def prepare_cell(settings: ExperimentSettings, cell: Cell) -> str:
     return cell_state(settings)
 
 
-def _differences(a, b, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        return [d for key in a.keys() | b.keys() for d in _differences(a.get(key), b.get(key), f"{prefix}{key}.")]
-    return [] if a == b else [f"{prefix[:-1]}: {a!r} -> {b!r}"]
+_MISSING = object()
+
+
+def _differences(held, wanted, default, prefix: str = "") -> list[str]:
+    """Where two cells' settings differ. A setting the held cell.json lacks was added to the code since, and every
+    setting added keeps the earlier behaviour at its default: absent there and at its default here is no difference."""
+    if isinstance(held, dict) and isinstance(wanted, dict):
+        default = default if isinstance(default, dict) else {}
+        keys = held.keys() | wanted.keys()
+        return [d for k in keys for d in _differences(held.get(k, _MISSING), wanted.get(k, _MISSING), default.get(k, _MISSING), f"{prefix}{k}.")]
+    if held is _MISSING and wanted == default:
+        return []
+    return [] if held == wanted else [f"{prefix[:-1]}: {None if held is _MISSING else held!r} -> {None if wanted is _MISSING else wanted!r}"]
 
 
 def default_threads(jobs: int, threads: int | None) -> int:
