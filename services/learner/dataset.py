@@ -467,7 +467,7 @@ class Sampler:
         self._speed, self._command, self._label = _Column(np.float32), _Column(np.int64), _Column(np.float32, (2,))
         self._class = _Column(np.int8)  # every step's `SampleClass` (or UNLABELLED), kept current per episode
         self._members: dict[int, list[int]] = {}  # episode number -> positions of its segments
-        self._weighted: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}  # (k, weighting) -> per-index weight, its cumsum
+        self._weighted: dict[tuple[int, str], tuple[np.ndarray, np.ndarray] | None] = {}  # (k, weighting) -> per-index weight, its cumsum
         self._eligible: dict[int, tuple[_Column, _Column]] = {}  # k -> (segment position, t)
         for seg in segments:
             self.add(seg)
@@ -603,26 +603,30 @@ class Sampler:
             need = "labelled steps" if k == 0 else f"labelled steps t with t + {k} inside their segment"
             raise NothingToSample(f"no {need} among {len(self._segments)} segments ({self._n_steps} steps)")
         balanced = int(round(balance * batch))
-        if weighting is None or weighting.uniform:
+        weighted = None if weighting is None or weighting.uniform else self._weights(k, weighting)
+        if weighted is None:
             j = rng.integers(0, len(t), size=batch - balanced)
             if balanced:
                 j = np.concatenate([j, self._balanced(pos.values, t.values, balanced, rng)])
             return pos.values[j], t.values[j]
-        weight, cumulative = self._weights(k, weighting)
+        weight, cumulative = weighted
         j = _draw_weighted(cumulative, batch - balanced, rng)
         if balanced:
             j = np.concatenate([j, self._balanced_weighted(pos.values, t.values, weight, balanced, rng)])
         return pos.values[j], t.values[j]
 
-    def _weights(self, k: int, weighting: Weighting) -> tuple[np.ndarray, np.ndarray]:
-        """Each eligible index's weight under `weighting` for the data set as it is, and their running sum."""
+    def _weights(self, k: int, weighting: Weighting) -> tuple[np.ndarray, np.ndarray] | None:
+        """Each eligible index's weight under `weighting` for the data set as it is, and their running sum; None where
+        every eligible step weighs the same (iteration 0's demonstrations, one class): then the draws are the
+        unweighted ones, so behaviour cloning is the same whatever the weighting and versions 0 pair across modes."""
         key = (k, weighting.name)
         if key not in self._weighted:
             pos, t = self._index(k)
             classes = self._class.values[self._starts.values[pos.values] + t.values].astype(np.int64)
-            per_class = class_weights(weighting, np.bincount(classes, minlength=N_CLASSES))
+            counts = np.bincount(classes, minlength=N_CLASSES)
+            per_class = class_weights(weighting, counts)
             weight = per_class[classes]
-            self._weighted[key] = (weight, np.cumsum(weight))
+            self._weighted[key] = None if np.ptp(per_class[counts > 0]) == 0 else (weight, np.cumsum(weight))
         return self._weighted[key]
 
     def _balanced(self, pos: np.ndarray, t: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

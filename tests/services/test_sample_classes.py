@@ -188,6 +188,16 @@ def test_uniform_weighting_draws_what_no_weighting_draws(sampler):
     assert a["segment"].tolist() == b["segment"].tolist() and a["t"].tolist() == b["t"].tolist()
 
 
+def test_demonstrations_alone_draw_as_unweighted_whatever_the_weighting():
+    # Iteration 0 has one class: every weighting gives it the same weight, so behaviour cloning draws the
+    # same batches in every mode and versions 0 pair across them (common random numbers).
+    demos = Sampler(cut("e" * 120, "demo", command=lane_change))
+    plain = demos.sample_branched(64, np.random.default_rng(5), 0.5)
+    for name in ("iwr", "sirius"):
+        weighted = demos.sample_branched(64, np.random.default_rng(5), 0.5, WEIGHTINGS[name])
+        assert weighted["t"].tolist() == plain["t"].tolist()
+
+
 def test_a_class_weighing_zero_is_never_drawn(sampler):
     got = drawn_classes(sampler, parse_weighting("pre_intervention=0,demonstration=0"), balance=0.5, n=5000)
     assert got[PRE] == 0 and got[D] == 0 and got[INT] + got[P] == pytest.approx(1.0)
