@@ -470,7 +470,9 @@ class Sampler:
         self._weighted: dict[tuple[int, str], tuple[np.ndarray, np.ndarray] | None] = {}  # (k, weighting) -> per-index weight, its cumsum
         self._eligible: dict[int, tuple[_Column, _Column]] = {}  # k -> (segment position, t)
         for seg in segments:
-            self.add(seg)
+            self._append(seg)
+        for members in self._members.values():
+            self._classify(members)  # once per episode, not once per segment
 
     @classmethod
     def from_store(cls, store: SegmentStore) -> Sampler:
@@ -480,6 +482,10 @@ class Sampler:
         return len(self._segments)
 
     def add(self, seg: Segment) -> None:
+        self._classify(self._append(seg))
+
+    def _append(self, seg: Segment) -> list[int]:
+        """Index a segment's steps; returns the positions of its episode's segments, whose classes are now stale."""
         shape = (seg.stack, *seg.frames.shape[1:])
         if self._shape is None:
             self._shape = shape
@@ -497,12 +503,12 @@ class Sampler:
         self._class.extend(np.zeros(len(seg)))
         members = self._members.setdefault(int(self._episodes.values[position]), [])
         members.append(position)
-        self._classify(members)
         self._weighted.clear()
         for k, (pos, t) in self._eligible.items():
             ts = _eligible_steps(seg, k)
             pos.extend(np.full(ts.size, position))
             t.extend(ts)
+        return members
 
     def _classify(self, members: list[int]) -> None:
         """(Re)derive the classes of one episode's steps: a later segment can make earlier steps pre-intervention."""

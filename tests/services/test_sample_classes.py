@@ -182,6 +182,14 @@ def test_the_sampler_draws_each_class_in_its_share(sampler):
     assert got[INT] == pytest.approx(0.5, abs=0.02)
 
 
+def test_segments_added_one_by_one_get_the_classes_of_a_sampler_built_at_once(sampler):
+    # The policy episode's segments arrive last to first: a later takeover re-marks steps already indexed.
+    one_by_one = Sampler()
+    for seg in cut("e" * 200, "demo", episode=0, command=lane_change) + cut(("p" * 30 + "eeeee") * 8, "demo", episode=1, command=lane_change)[::-1]:
+        one_by_one.add(seg)
+    assert one_by_one.class_counts().tolist() == sampler.class_counts().tolist() == [200, 40, 32, 0, 0, 208]
+
+
 def test_uniform_weighting_draws_what_no_weighting_draws(sampler):
     a = sampler.sample_branched(64, np.random.default_rng(3), 0.5)
     b = sampler.sample_branched(64, np.random.default_rng(3), 0.5, WEIGHTINGS["uniform"])
