@@ -80,6 +80,7 @@ from services.learner.dataset import SegmentStore
 from services.learner.ingest import IngestServer
 from services.learner.learner import Learner
 from services.learner.run import append_metrics, iteration_line, read_metrics, store_frames
+from services.learner.sample_classes import expert_labels
 from services.learner.settings import LearnerServiceSettings
 
 log = logging.getLogger(__name__)
@@ -137,6 +138,8 @@ class LearnerService:
         self.schedule_msg: ScheduleMessage | None = None
         self.schedule_bytes: bytes | None = None
         self.lags: list[int] = []
+        self._expert_frames = 0
+        """Labels the expert gave (`expert_labels`) in the segments stored since the last metrics line."""
         self.dropped_reports = 0
         self._last_metrics = 0.0
         log.info(
@@ -170,6 +173,7 @@ class LearnerService:
     def _on_segment(self, segment: Segment, added: bool) -> None:
         self.learner.on_stored(segment, added)
         if added:
+            self._expert_frames += expert_labels(segment)
             at = time.time()
             self.lags.append(max(self.learner.version, 0) - segment.version)
             summary = summarize_segment(segment, store_frames(self.learner))
@@ -252,7 +256,7 @@ class LearnerService:
             if self.learner.version < iteration:
                 self.train(self.s.learner.round_steps(store_frames(self.learner)))
             start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
-            self.lags = []
+            self.lags, self._expert_frames = [], 0
             reports = self.phase(iteration, "drive", iteration, self.s.minutes_per_iteration, self.s.collect)
             line = self._line(iteration, reports, frames, segments, time.perf_counter() - start)
             self.until_room("the metrics line", append_metrics, self.metrics_path, line)
@@ -263,7 +267,7 @@ class LearnerService:
 
     def run_async(self) -> list[dict]:
         lines = read_metrics(self.metrics_path)
-        self.reports, self.lags = [], []
+        self.reports, self.lags, self._expert_frames = [], [], 0
         self.publish_schedule(len(lines), "drive", self.learner.version, self.s.minutes_per_iteration, self.s.collect, continuous=True)
         start, frames, segments = time.perf_counter(), store_frames(self.learner), len(self.store)
         # A round for each line but the last, as many as ever, one line ahead: the first as the drive begins
@@ -279,6 +283,7 @@ class LearnerService:
                 self._publish_iteration(line)
                 lines.append(line)
                 start, frames, segments, self.lags = time.perf_counter(), store_frames(self.learner), len(self.store), []
+                self._expert_frames = 0
             if rounds < min(len(lines) - first + 1, most):
                 self.train_round(self.settings.publish_every)
                 rounds += 1
@@ -396,6 +401,7 @@ class LearnerService:
             self.learner,
             drive_s,
         )
+        line["expert_frames"] = self._expert_frames  # the labels the expert gave since the last line (`expert_labels`)
         line["actors"] = len(reports)
         line["policy_lag"] = _lag_stats(self.lags)
         return line

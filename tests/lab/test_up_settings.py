@@ -20,7 +20,7 @@ UP_SH_DEFAULTS = {
     "m": 5, "m-post": None, "batch-size": 64, "lr": 3e-4, "bc-steps": 400, "train-steps": 250, "augment-pad": 0, "threads": 2,
     "dropout": 0.5, "runs-dir": "runs", "negatives": "near", "policy-hz": 5.0, "loss-log-every": 25, "record-steps": True,
     "device": "auto", "precision": "auto", "prefetch": None, "encoder": "small", "checkpoints-kept": 3, "train-epochs": 0.0, "steer-weight": 0.0,
-    "command-balance": 0.5, "bank-episodes": 6, "bank-seconds": 120.0,
+    "command-balance": 0.5, "sample-weights": "uniform", "bank-episodes": 6, "bank-seconds": 120.0,
 }  # fmt: skip
 ONE_PROCESS_ONLY = {"loss-log-every", "record-steps", "policy-hz", "bank-episodes", "bank-seconds"}
 """Options of lfi experiment that the learner on the bus has no use for (the actors' step rate is their own): file settings there."""
@@ -41,7 +41,7 @@ def defaults(cls) -> dict:
 def test_the_three_commands_share_one_declaration_with_deploy_up_sh_defaults():
     experiment, learner, up = defaults(ExperimentSettings), defaults(LearnerServiceSettings), defaults(UpSettings)
     assert {k: experiment[k] for k in UP_SH_DEFAULTS} == UP_SH_DEFAULTS
-    assert len(experiment) == 38 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
+    assert len(experiment) == 39 and experiment.keys() - UP_SH_DEFAULTS.keys() == {"run"}
     shared = experiment.keys() - {"run"} - ONE_PROCESS_ONLY
     assert {k: learner[k] for k in shared} == {k: up[k] for k in shared} == {k: experiment[k] for k in shared}
     assert (experiment["run"], learner["run"], up["run"]) == (None, "default", None)
