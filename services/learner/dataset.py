@@ -609,7 +609,7 @@ class Sampler:
             need = "labelled steps" if k == 0 else f"labelled steps t with t + {k} inside their segment"
             raise NothingToSample(f"no {need} among {len(self._segments)} segments ({self._n_steps} steps)")
         balanced = int(round(balance * batch))
-        weighted = None if weighting is None or weighting.uniform else self._weights(k, weighting)
+        weighted = None if weighting is None else self._weights(k, weighting)
         if weighted is None:
             j = rng.integers(0, len(t), size=batch - balanced)
             if balanced:

@@ -346,10 +346,11 @@ class DataFiles:
             self._writer = None
 
 
-def _episodes(segments: list[Segment], names: tuple[str, ...], fps: int) -> Iterator[tuple[Segment, int, int, dict, list[str]]]:
-    """(segment, episode_index, first global index, its step columns, its tasks) in store order."""
+def _episodes(segments: list[Segment], classes_of: list[np.ndarray], names: tuple[str, ...], fps: int) -> Iterator[tuple[Segment, int, int, dict, list[str]]]:
+    """(segment, episode_index, first global index, its step columns, its tasks) in store order; `classes_of`: each
+    segment's sample classes (`classify_all`)."""
     first = 0
-    for episode_index, (seg, classes) in enumerate(zip(segments, classify_all(segments))):
+    for episode_index, (seg, classes) in enumerate(zip(segments, classes_of)):
         columns = step_columns(seg, episode_index, first, fps, classes)
         tasks = [names[c] for c in sorted(set(columns["command"].tolist()))]
         yield seg, episode_index, first, columns, tasks
@@ -359,8 +360,9 @@ def _episodes(segments: list[Segment], names: tuple[str, ...], fps: int) -> Iter
 def write_lerobot(segments: list[Segment], root: Path, fps: int, names: tuple[str, ...], robot_type: str | None) -> None:
     """The LeRobotDataset v3.0 layout of `segments` under `root` (see the module docstring)."""
     files, stats, rows = DataFiles(root), Stats(), []
+    classes_of = classify_all(segments)
     try:
-        for seg, episode_index, first, columns, tasks in _episodes(segments, names, fps):
+        for seg, episode_index, first, columns, tasks in _episodes(segments, classes_of, names, fps):
             chunk, file = files.write(step_table(seg, columns, "png"))
             stats.add(columns, step_frames(seg))
             row = episode_row(seg, episode_index, first, tasks, "png")
@@ -373,7 +375,7 @@ def write_lerobot(segments: list[Segment], root: Path, fps: int, names: tuple[st
     write_tasks(root / "meta" / "tasks.parquet", names)
     hw = segments[0].frames.shape[1:]
     info = lerobot_info(fps, hw, names, robot_type, episodes=len(rows), frames=sum(len(s) for s in segments))
-    info["lfi/sample_classes"] = sample_class_info(segments)
+    info["lfi/sample_classes"] = sample_class_info(classes_of)
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
     (root / "meta" / "stats.json").write_text(json.dumps(stats.result(), indent=4) + "\n")
 
@@ -399,9 +401,9 @@ def lerobot_info(fps: int, hw: tuple[int, int], names: tuple[str, ...], robot_ty
     }
 
 
-def sample_class_info(segments: list[Segment]) -> dict:
+def sample_class_info(classes_of: list[np.ndarray]) -> dict:
     """What the ``sample_class`` column's values mean, and each weighting preset's weight per class on this data."""
-    classes = np.concatenate(classify_all(segments))
+    classes = np.concatenate(classes_of)
     return {
         "names": list(CLASS_NAMES),
         "unlabelled": UNLABELLED,
@@ -432,12 +434,13 @@ def write_tasks(path: Path, names: tuple[str, ...]) -> None:
 def write_parquet(segments: list[Segment], root: Path, fps: int, names: tuple[str, ...]) -> None:
     """steps.parquet (one row group per segment, raw pixels) and segments.parquet."""
     hw = segments[0].frames.shape[1:]
+    classes_of = classify_all(segments)
     features = lerobot_info(fps, hw, names, None, 0, 0)["features"]
-    lfi = {"frame_shape": list(hw), "fps": fps, "commands": list(names), "features": features, "sample_classes": sample_class_info(segments)}
+    lfi = {"frame_shape": list(hw), "fps": fps, "commands": list(names), "features": features, "sample_classes": sample_class_info(classes_of)}
     meta = {"lfi": json.dumps(lfi)}
     writer, rows = None, []
     try:
-        for seg, episode_index, first, columns, tasks in _episodes(segments, names, fps):
+        for seg, episode_index, first, columns, tasks in _episodes(segments, classes_of, names, fps):
             table = step_table(seg, columns, "raw")
             if writer is None:
                 writer = pq.ParquetWriter(root / "steps.parquet", table.schema.with_metadata(meta), compression="snappy")

@@ -27,8 +27,11 @@ from services.learner.learner import Learner
 log = logging.getLogger(__name__)
 
 
-def iteration_line(iteration: int, version: int, metrics: RolloutMetrics, frames_added: int, segments_added: int, learner: Learner, drive_s: float) -> dict:
-    """One line of metrics.jsonl: version `version`'s training round and its drive (every actor's, merged)."""
+def iteration_line(
+    iteration: int, version: int, metrics: RolloutMetrics, frames_added: int, segments_added: int, expert_frames: int, learner: Learner, drive_s: float
+) -> dict:
+    """One line of metrics.jsonl: version `version`'s training round and its drive (every actor's, merged);
+    `expert_frames`: the labels of its segments that took the expert (`sample_classes.expert_labels`)."""
     terms = learner.last_terms  # the training round that made this version
     return {
         "iteration": iteration,
@@ -36,6 +39,7 @@ def iteration_line(iteration: int, version: int, metrics: RolloutMetrics, frames
         **{k: v for k, v in metrics.to_dict().items() if k != "kept"},
         "frames_added": frames_added,
         "segments_added": segments_added,
+        "expert_frames": expert_frames,
         "dataset_segments": len(learner.store),
         "dataset_frames": store_frames(learner),
         "losses": {k: v for k, v in terms.items() if k not in ("d_plus", "d_minus", "samples_per_s", "train_s")},

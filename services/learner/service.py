@@ -398,10 +398,10 @@ class LearnerService:
             metrics,
             store_frames(self.learner) - frames_before,
             len(self.store) - segments_before,
+            self._expert_frames,
             self.learner,
             drive_s,
         )
-        line["expert_frames"] = self._expert_frames  # the labels the expert gave since the last line (`expert_labels`)
         line["actors"] = len(reports)
         line["policy_lag"] = _lag_stats(self.lags)
         return line

@@ -179,8 +179,7 @@ def run_iteration(s: ExperimentSettings, learner: Learner, iteration: int) -> di
         metrics.takeovers,
         frames_added,
     )
-    line = iteration_line(iteration, version, metrics, frames_added, kept.segments, learner, time.perf_counter() - start)
-    return line | {"expert_frames": kept.expert_frames}
+    return iteration_line(iteration, version, metrics, frames_added, kept.segments, kept.expert_frames, learner, time.perf_counter() - start)
 
 
 def bank_score(s: ExperimentSettings, learner: Learner, iteration: int) -> dict:
